@@ -7,6 +7,7 @@ optimal-control problem and the generated C code.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -73,3 +74,24 @@ def ops_for(*values: Any) -> Any:
             if isinstance(v, (ca.SX, ca.MX, ca.DM)):
                 return CasadiOps()
     return NUMPY
+
+
+class MathOps:
+    """Python-float backend (the math module): the fastest way to evaluate a handful of scalar expressions."""
+
+    name = "math"
+    sin, cos, tan = staticmethod(math.sin), staticmethod(math.cos), staticmethod(math.tan)
+    arctan, arctan2, sqrt = staticmethod(math.atan), staticmethod(math.atan2), staticmethod(math.sqrt)
+    tanh, fabs = staticmethod(math.tanh), staticmethod(abs)
+    fmax, fmin = staticmethod(max), staticmethod(min)
+
+    @staticmethod
+    def if_else(cond: Any, if_true: Any, if_false: Any) -> Any:
+        return if_true if cond else if_false
+
+    @staticmethod
+    def heaviside(x: Any) -> Any:
+        return 1.0 if x >= 0 else 0.0
+
+
+MATH = MathOps()

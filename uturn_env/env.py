@@ -1,0 +1,320 @@
+"""UTurnEnv: the minimum-time U-turn as a Gymnasium environment (one car)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import episode
+from .backend import MATH
+from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SN, SS, V, trim_state
+from .params import DRIVER_LIMITS, DriverLimits, LayoutLike, Model, TyreLike, Vehicle, make_model
+from .road import U_TURN, Road
+from .simulate import N_SIM, STEER, TORQUE, Integrator
+
+START_SPEED = 55.0 / 3.6  # [m/s] Table 3
+#: The randomised starts used for robustness work and the leaderboard: uniform +- these around Table 3.
+RANDOM_START = {"speed_noise": 1.0, "offset_noise": 0.5, "heading_noise": 0.05}
+_RESET_KEYS = {"speed", "offset", "heading", "speed_noise", "offset_noise", "heading_noise"}
+
+
+def resolve_limits(limits: DriverLimits | None, **overrides: float | None) -> DriverLimits:
+    """Driver limits from a :class:`DriverLimits` and/or individual keyword overrides (None = keep)."""
+    base = limits if limits is not None else DRIVER_LIMITS
+    if not isinstance(base, DriverLimits):
+        raise ValueError(f"limits must be a uturn_env.DriverLimits, got {limits!r}")
+    changes = {k: v for k, v in overrides.items() if v is not None}
+    for key, value in changes.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{key} must be a number, got {value!r}")
+    return DriverLimits(**{**base.__dict__, **changes}) if changes else base
+
+
+def check_positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
+    r"""Drive a car through a 180 deg U-turn in minimum time (Tavernini et al., 2013).
+
+    ## Description
+    A 14-state vehicle model (MODEL.md §3): planar car body, Pacejka combined-slip tyres with relaxation, load
+    transfer with suspension lag, spinning wheels with a 110 kW power limit and a front/rear/all-wheel-drive torque
+    split. The road (MODEL.md §7) is a 30 m straight, a 180 deg left arc of 10 m radius and a 30 m straight, 10 m
+    wide. The episode starts at 55 km/h and ends when the car crosses the finish line 91.416 m down the road.
+    Four road surfaces (``tyre`` 1 dry, 2 wet, 3 dirt, 4 gravel) and three layouts (``layout`` fwd, rwd, awd).
+
+    ## Action Space
+    ``Box(-1, 1, (2,), float32)``: a rate-limited driver. Out-of-range values are clipped; NaN/inf raise.
+
+    | Num | Action | Min | Max | Unit |
+    |-----|--------|-----|-----|------|
+    | 0 | steer rate d(delta)/dt / ``max_steer_rate`` (> 0 steers left) | -1 | 1 | - |
+    | 1 | torque rate d(gamma_t)/dt / ``max_torque_rate`` (> 0 accelerates) | -1 | 1 | - |
+
+    The rates are held over one control period (``control_period``, 0.05 s) and cut so that the steer stays in
+    ``[-max_steer, max_steer]`` and the torque in ``[min_torque, max_torque]``; a positive torque is also capped by
+    the engine power (eq. 33) inside the integrator and after each step.
+
+    ## Observation Space
+    ``Box(-inf, inf, (27,), float32)``. Typical ranges are given; all entries are finite.
+
+    | Num | Observation | Min | Max | Unit |
+    |-----|-------------|-----|-----|------|
+    | 0 | speed V / 30 m/s | 0 | ~1.3 | - |
+    | 1 | drift angle beta | -pi/2 | pi/2 | rad |
+    | 2 | yaw rate Omega / 2 rad/s | ~-1.5 | ~1.5 | - |
+    | 3 | rear longitudinal slip (omegaR r - Vx) / max(omegaR r, Vx, 1 m/s) | -1 | 1 | - |
+    | 4 | front longitudinal slip, same for the front axle | -1 | 1 | - |
+    | 5-8 | tyre forces fR, fF, sR, sF | -1 | 1 | M g |
+    | 9-10 | vertical loads nR, nF | 0 | 1 | M g |
+    | 11 | lateral offset sn / half-width (> 0 left) | -1 | 1 | - |
+    | 12-13 | rear / front axle offset (sn - b sin alpha, sn + a sin alpha) / half-width | -1 | 1 | - |
+    | 14-15 | sin and cos of the heading alpha relative to the road | -1 | 1 | - |
+    | 16 | steer delta / max_steer | -1 | 1 | - |
+    | 17 | torque gamma_t / max_torque | min/max | 1 | - |
+    | 18 | power-limit headroom (cap - gamma_t) / max_torque, clipped | 0 | 1 | - |
+    | 19 | distance to go / road length | 0 | 1 | - |
+    | 20-26 | road curvature K * 10 m at 0, 5, 10, 15, 20, 30, 40 m ahead | -1 | 1 | - |
+
+    The raw state is ``info["state"]`` (and ``env.unwrapped.state``): the 14 states in MODEL.md order and SI units;
+    the driver state is ``info["steer"]`` [rad] and ``info["torque"]`` [m].
+
+    ## Rewards
+    ``r = -dt + progress_weight * (min(ss', L) - min(ss, L)) / reference_speed - crash_penalty * [crashed]``.
+    ``dt`` is the control period, or on the finishing step the part of it before the finish line, so the time term
+    sums to the manoeuvre time T. The progress term is potential-based; it telescopes, so a finished episode's
+    undiscounted return is exactly ``-T + progress_weight * L / reference_speed`` (L = 91.416 m; 4.571 s with the
+    defaults). The parts are in ``info["reward_time"]``, ``info["reward_progress"]``, ``info["reward_penalty"]``.
+
+    ## Starting State
+    Table 3: V = 55 km/h on the centre line (sn = 0), aligned with the road (alpha = 0), no drift or yaw rate,
+    free-rolling wheels, static loads (61 % front), zero tyre forces, steer and torque 0.
+    ``reset(options=...)`` accepts ``speed`` [m/s], ``offset`` [m], ``heading`` [rad] for the nominal start, and
+    ``speed_noise``, ``offset_noise``, ``heading_noise`` for uniform noise of that half-width around it
+    (``uturn_env.RANDOM_START`` is the set the leaderboard uses); all off by default.
+
+    ## Episode End
+    Termination (``info["termination"]``):
+    1. ``finished``: the car crossed ss = L. ``info`` then holds ``manoeuvre_time`` [s] (interpolated inside the
+       step), ``exit_speed`` [m/s], ``exit_drift``, ``exit_yaw_rate``, ``exit_heading`` (MODEL.md §8: beta, Omega,
+       alpha should be 0 at the exit).
+    2. ``off_road``: an axle centre left the road (eqs. 34-35), ``crash_penalty`` applies (also to 3-6).
+    3. ``stalled``: V < 1 m/s.
+    4. ``spun_out``: |beta| > 90 deg.
+    5. ``wrong_way``: ss < -5 m.
+    6. ``diverged``: a state became non-finite (never observed; a guard against integrator failure).
+
+    Truncation: the ``TimeLimit`` wrapper of the registered id, 400 steps (20 s at the default control period).
+
+    ## Arguments
+    >>> import gymnasium as gym
+    >>> import uturn_env
+    >>> env = gym.make("UTurn-v0", tyre=4, layout="awd")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, float(info["state"][0] * 3.6)
+    ((27,), 55.0)
+    >>> obs, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0], dtype=np.float32))
+    >>> round(reward, 6) == round(info["reward_time"] + info["reward_progress"], 6)
+    True
+
+    * ``tyre``: 1-4 (Table 1) or a :class:`uturn_env.Tyre`; ``layout``: "fwd", "rwd", "awd" or a
+      :class:`uturn_env.Layout`; ``vehicle``: a :class:`uturn_env.Vehicle` (Table 2 by default); ``road``: a
+      :class:`uturn_env.Road` (the U-turn by default).
+    * ``limits`` (:class:`uturn_env.DriverLimits`) and the overrides ``max_steer`` [rad], ``max_steer_rate``
+      [rad/s], ``max_torque_rate`` [m/s], ``max_torque`` [m]: driver limits (MODEL.md §9 defaults).
+    * ``control_period`` [s] (0.05) and ``substeps`` (5 RK4 steps per control period).
+    * ``progress_weight`` (1.0, 0 disables shaping), ``reference_speed`` [m/s] (20), ``crash_penalty`` [s] (10).
+    * ``render_mode``: None, "rgb_array" or "human"; ``backend``: "auto", "c" (compiled) or "numpy".
+
+    ## Version History
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        tyre: TyreLike = 1,
+        layout: LayoutLike = "awd",
+        *,
+        vehicle: Vehicle | None = None,
+        road: Road | None = None,
+        limits: DriverLimits | None = None,
+        max_steer: float | None = None,
+        max_steer_rate: float | None = None,
+        max_torque_rate: float | None = None,
+        max_torque: float | None = None,
+        control_period: float = 0.05,
+        substeps: int = 5,
+        progress_weight: float = 1.0,
+        reference_speed: float = 20.0,
+        crash_penalty: float = 10.0,
+        render_mode: str | None = None,
+        backend: str = "auto",
+    ) -> None:
+        limits = resolve_limits(limits, max_steer=max_steer, max_steer_rate=max_steer_rate,
+                                max_torque_rate=max_torque_rate, max_torque=max_torque)
+        self.model: Model = make_model(tyre, layout, vehicle, limits)
+        if road is not None and not isinstance(road, Road):
+            raise ValueError(f"road must be a uturn_env.Road, got {road!r}")
+        self.road: Road = road or U_TURN
+        self.control_period = check_positive("control_period", control_period)
+        if not (isinstance(progress_weight, (int, float)) and math.isfinite(progress_weight) and progress_weight >= 0):
+            raise ValueError(f"progress_weight must be a finite number >= 0, got {progress_weight!r}")
+        self.progress_weight = float(progress_weight)
+        self.reference_speed = check_positive("reference_speed", reference_speed)
+        if not (isinstance(crash_penalty, (int, float)) and math.isfinite(crash_penalty) and crash_penalty >= 0):
+            raise ValueError(f"crash_penalty must be a finite number >= 0, got {crash_penalty!r}")
+        self.crash_penalty = float(crash_penalty)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"unknown render_mode {render_mode!r}: allowed are None, 'human', 'rgb_array'")
+        self.render_mode = render_mode
+        self.integrator = Integrator(self.model, self.road, self.control_period, substeps, backend)
+
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (episode.OBSERVATION_SIZE,), np.float32)
+        self._z = np.zeros((1, N_SIM))
+        self._rates = np.zeros((1, 2))
+        self._next = np.zeros((1, N_SIM))
+        self.time = 0.0
+        self.path: list[tuple[float, float]] = []
+        self._renderer: Any = None
+
+    # ------------------------------------------------------------------ API
+    @property
+    def state(self) -> np.ndarray:
+        """The 14 states, MODEL.md order, SI units (a copy)."""
+        return self._z[0, :N_STATES].copy()
+
+    @property
+    def sim_state(self) -> np.ndarray:
+        """The 14 states followed by steer [rad] and torque [m] (a copy)."""
+        return self._z[0].copy()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        speed, offset, heading = start_conditions(options, self.np_random)
+        self._z[0, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading)
+        self._z[0, STEER] = self._z[0, TORQUE] = 0.0
+        self.time = 0.0
+        self.path = []
+        if self.render_mode is not None:
+            self.path.append(self._position())
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), self._info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
+        a0, a1 = check_action(action)
+        z, limits = self._z[0], self.model.limits
+        dt = self.control_period
+        steer_rate, torque_rate = episode.driver_rates(z[STEER], z[TORQUE], a0, a1, limits, dt, MATH)
+        self._rates[0, 0], self._rates[0, 1] = steer_rate, torque_rate
+        before = z.copy()
+        self.integrator.step(self._z, self._rates, self._next)
+        self._z, self._next = self._next, self._z
+        z = self._z[0]
+        if z[TORQUE] > 0:  # the engine cannot deliver more than its power (eq. 33): no wind-up of gamma_t
+            z[TORQUE] = min(z[TORQUE], episode.power_cap(z, self.model, MATH))
+
+        finite = bool(np.isfinite(z).all())
+        code = episode.termination(z, self.model, self.road, MATH) if finite else episode.DIVERGED
+        info_extra: dict[str, Any] = {}
+        elapsed = dt
+        if code == episode.FINISHED:
+            frac = episode.finish_fraction(before[SS], z[SS], self.road.length, MATH)
+            elapsed = frac * dt
+            exit_values = before + frac * (z - before)
+            info_extra = {"manoeuvre_time": self.time + elapsed, "exit_speed": float(exit_values[V]),
+                          "exit_drift": float(exit_values[BETA]), "exit_yaw_rate": float(exit_values[OMEGA]),
+                          "exit_heading": float(exit_values[ALPHA])}
+        self.time += elapsed
+        length = self.road.length
+        progress = (min(z[SS], length) - min(before[SS], length)) if finite else 0.0
+        reward_time = -elapsed
+        reward_progress = self.progress_weight * progress / self.reference_speed
+        crashed = code not in (episode.RUNNING, episode.FINISHED)
+        reward_penalty = -self.crash_penalty if crashed else 0.0
+        if not finite:  # keep the last finite state so observations stay finite
+            self._z[0] = before
+        reward = reward_time + reward_progress + reward_penalty
+
+        if self.render_mode is not None:
+            self.path.append(self._position())
+        if self.render_mode == "human":
+            self.render()
+        info = self._info()
+        info.update(reward_time=reward_time, reward_progress=reward_progress, reward_penalty=reward_penalty,
+                    termination=episode.TERMINATION_NAMES[code], **info_extra)
+        return self._observation(), reward, code != episode.RUNNING, False, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if self._renderer is None:
+            from .render import Renderer
+
+            self._renderer = Renderer(self.road, self.model, human=self.render_mode == "human")
+        return self._renderer.draw(self._z[0], self.path, self.time)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ helpers
+    def _observation(self) -> np.ndarray:
+        return np.array(episode.observe(self._z[0], self.model, self.road, MATH), dtype=np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        z = self._z[0]
+        return {"state": z[:N_STATES].copy(), "steer": float(z[STEER]), "torque": float(z[TORQUE]), "t": self.time}
+
+    def _position(self) -> tuple[float, float]:
+        x, y = self.road.to_global(np.array([self._z[0, SS]]), np.array([self._z[0, SN]]))
+        return float(x[0]), float(y[0])
+
+
+def check_action(action: Any) -> tuple[float, float]:
+    """The two action components as floats, clipped to [-1, 1]; a clear error for a bad shape or NaN/inf."""
+    try:
+        arr = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"action must be 2 numbers in [-1, 1], got {action!r}") from err
+    if arr.shape != (2,):
+        raise ValueError(f"action must have shape (2,) (steer rate, torque rate), got shape {arr.shape}: {action!r}")
+    a0, a1 = float(arr[0]), float(arr[1])
+    if not (math.isfinite(a0) and math.isfinite(a1)):
+        raise ValueError(f"action must be finite, got {action!r}")
+    return min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
+
+
+def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator) -> tuple[float, float, float]:
+    """(speed [m/s], offset [m], heading [rad]) of a reset, from Table 3 and ``options`` (see UTurnEnv)."""
+    options = dict(options or {})
+    unknown = set(options) - _RESET_KEYS
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {sorted(unknown)}: allowed are {sorted(_RESET_KEYS)}")
+    for key, value in options.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"reset option {key!r} must be a finite number, got {value!r}")
+        if key.endswith("_noise") and value < 0:
+            raise ValueError(f"reset option {key!r} must be >= 0, got {value!r}")
+    speed = float(options.get("speed", START_SPEED))
+    offset = float(options.get("offset", 0.0))
+    heading = float(options.get("heading", 0.0))
+    noise = [float(options.get(k, 0.0)) for k in ("speed_noise", "offset_noise", "heading_noise")]
+    if any(noise):
+        du, dn, da = rng.uniform(-1.0, 1.0, 3) * noise
+        speed, offset, heading = speed + du, offset + dn, heading + da
+    if speed < 2 * episode.STALL_SPEED:
+        raise ValueError(f"start speed must be >= {2 * episode.STALL_SPEED} m/s, got {speed!r}")
+    return speed, offset, heading

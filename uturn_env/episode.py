@@ -1,0 +1,113 @@
+"""Episode rules shared by :class:`~uturn_env.env.UTurnEnv` and :class:`~uturn_env.vector.UTurnVectorEnv`.
+
+Each function is written once against a backend (``MATH`` for one car as Python floats, ``NUMPY`` for arrays of N
+cars), so the single and the batched env apply literally the same rules: the rate-limited driver, the observation,
+the road boundaries (eqs. 34-35), the finish interpolation and the termination reasons.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from .dynamics import ALPHA, BETA, F_F, F_R, N_F, N_R, OMEGA, OMEGA_F, OMEGA_R, S_F, S_R, SN, SS, V
+from .params import DriverLimits, Model
+from .road import Road
+from .simulate import STEER, TORQUE
+
+#: Distances ahead [m] at which the observation previews the road curvature.
+PREVIEW_DISTANCES = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0)
+CURVATURE_SCALE = 10.0  # [m] curvature is observed as K * 10 m (1 on the paper's arc)
+SPEED_SCALE = 30.0  # [m/s]
+YAW_RATE_SCALE = 2.0  # [rad/s]
+
+#: Termination reasons, in ``info["termination"]`` (single env) / as integer codes (batched env).
+RUNNING, FINISHED, OFF_ROAD, STALLED, SPUN_OUT, WRONG_WAY, DIVERGED = 0, 1, 2, 3, 4, 5, 6
+TERMINATION_NAMES = ("running", "finished", "off_road", "stalled", "spun_out", "wrong_way", "diverged")
+STALL_SPEED = 1.0  # [m/s] below this the car has stalled
+SPIN_OUT_DRIFT = math.pi / 2  # [rad] |beta| beyond 90 deg: sliding sideways or backwards
+WRONG_WAY_DISTANCE = -5.0  # [m] behind the start line
+
+OBSERVATION_LABELS = (
+    ("speed V / 30 m/s", "-"), ("drift angle beta", "rad"), ("yaw rate Omega / 2 rad/s", "-"),
+    ("rear longitudinal slip (omegaR r - Vx) / max(omegaR r, Vx)", "-"),
+    ("front longitudinal slip (omegaF r - Vx) / max(omegaF r, Vx)", "-"),
+    ("rear lateral force fR", "M g"), ("front lateral force fF", "M g"),
+    ("rear longitudinal force sR", "M g"), ("front longitudinal force sF", "M g"),
+    ("rear vertical load nR", "M g"), ("front vertical load nF", "M g"),
+    ("lateral offset sn / half-width", "-"), ("rear axle offset (sn - b sin alpha) / half-width", "-"),
+    ("front axle offset (sn + a sin alpha) / half-width", "-"),
+    ("sin of relative heading alpha", "-"), ("cos of relative heading alpha", "-"),
+    ("steer delta / delta_max", "-"), ("torque gamma_t / gamma_max", "-"),
+    ("power-limit headroom (cap - gamma_t) / gamma_max, clipped to [0, 1]", "-"),
+    ("distance to go / road length", "-"),
+) + tuple((f"curvature K(ss + {d:g} m) * 10 m", "-") for d in PREVIEW_DISTANCES)
+OBSERVATION_SIZE = len(OBSERVATION_LABELS)
+
+
+def driver_rates(steer: Any, torque: Any, action0: Any, action1: Any, limits: DriverLimits, dt: float,
+                 ops: Any) -> tuple[Any, Any]:
+    """Steer and torque rates over one control period (eqs. 30-32): action in [-1, 1] scales the rate limits,
+    and the rate is cut so that delta stays in [-delta_max, delta_max] and gamma_t in [gamma_min, gamma_max]."""
+    steer_end = ops.fmin(ops.fmax(steer + action0 * limits.max_steer_rate * dt, -limits.max_steer), limits.max_steer)
+    torque_end = ops.fmin(ops.fmax(torque + action1 * limits.max_torque_rate * dt, limits.min_torque),
+                          limits.max_torque)
+    return (steer_end - steer) / dt, (torque_end - torque) / dt
+
+
+def axle_offsets(z: Sequence[Any], model: Model, ops: Any) -> tuple[Any, Any]:
+    """Lateral offsets [m] of the rear and front axle centres: sn - b sin(alpha), sn + a sin(alpha) (eqs. 34-35)."""
+    sin_a = ops.sin(z[ALPHA])
+    return z[SN] - model.vehicle.cg_to_rear * sin_a, z[SN] + model.vehicle.cg_to_front * sin_a
+
+
+def power_cap(z: Sequence[Any], model: Model, ops: Any) -> Any:
+    """Largest propulsive gamma_t [m] the engine can deliver at the current axle spins (eq. 33)."""
+    veh = model.vehicle
+    spin = model.layout.drive_split * z[OMEGA_R] + (1.0 - model.layout.drive_split) * z[OMEGA_F]
+    return veh.max_power / (veh.mass * veh.g * ops.fmax(spin, model.guards.min_axle_speed))
+
+
+def _slip(wheel_speed: Any, vx: Any, ops: Any) -> Any:
+    return (wheel_speed - vx) / ops.fmax(ops.fmax(ops.fabs(wheel_speed), ops.fabs(vx)), 1.0)
+
+
+def observe(z: Sequence[Any], model: Model, road: Road, ops: Any) -> list[Any]:
+    """The scaled observation vector (see OBSERVATION_LABELS), one entry per row."""
+    veh, limits = model.vehicle, model.limits
+    r = veh.wheel_radius
+    half_width = 0.5 * (road.left_width + road.right_width)
+    speed, drift = z[V], z[BETA]
+    vx_rear = speed * ops.cos(drift)
+    vx_front = speed * ops.cos(drift - z[STEER]) + z[OMEGA] * veh.cg_to_front * ops.sin(z[STEER])
+    rear_offset, front_offset = axle_offsets(z, model, ops)
+    headroom = ops.fmin(ops.fmax((power_cap(z, model, ops) - z[TORQUE]) / limits.max_torque, 0.0), 1.0)
+    obs = [
+        speed / SPEED_SCALE, drift, z[OMEGA] / YAW_RATE_SCALE,
+        _slip(z[OMEGA_R] * r, vx_rear, ops), _slip(z[OMEGA_F] * r, vx_front, ops),
+        z[F_R], z[F_F], z[S_R], z[S_F], z[N_R], z[N_F],
+        z[SN] / half_width, rear_offset / half_width, front_offset / half_width,
+        ops.sin(z[ALPHA]), ops.cos(z[ALPHA]),
+        z[STEER] / limits.max_steer, z[TORQUE] / limits.max_torque, headroom,
+        (road.length - z[SS]) / road.length,
+    ]
+    obs += [road.curvature(z[SS] + d, ops) * CURVATURE_SCALE for d in PREVIEW_DISTANCES]
+    return obs
+
+
+def termination(z: Sequence[Any], model: Model, road: Road, ops: Any) -> Any:
+    """Termination code after a step: FINISHED beats the failures; RUNNING (0) while the episode goes on."""
+    rear_offset, front_offset = axle_offsets(z, model, ops)
+    low, high = -road.right_width, road.left_width
+    off_road = (rear_offset < low) | (rear_offset > high) | (front_offset < low) | (front_offset > high)
+    code = ops.if_else(z[SS] < WRONG_WAY_DISTANCE, WRONG_WAY, RUNNING)
+    code = ops.if_else(ops.fabs(z[BETA]) > SPIN_OUT_DRIFT, SPUN_OUT, code)
+    code = ops.if_else(z[V] < STALL_SPEED, STALLED, code)
+    code = ops.if_else(off_road, OFF_ROAD, code)
+    return ops.if_else(z[SS] >= road.length, FINISHED, code)
+
+
+def finish_fraction(ss_before: Any, ss_after: Any, finish: float, ops: Any) -> Any:
+    """Fraction of the last step at which the car crossed the finish line (linear in ss), in [0, 1]."""
+    gained = ops.fmax(ss_after - ss_before, 1e-12)
+    return ops.fmin(ops.fmax((finish - ss_before) / gained, 0.0), 1.0)

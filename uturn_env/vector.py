@@ -1,0 +1,201 @@
+"""UTurnVectorEnv: N cars stepped as numpy arrays through the same equations and episode rules as UTurnEnv.
+
+``gym.make_vec("uturn_env:UTurn-v0", num_envs=N)`` returns this class. The physics is the compiled (or numpy)
+integrator of :mod:`uturn_env.simulate` over the whole batch; the driver, observation, termination and reward rules
+are the functions of :mod:`uturn_env.episode`, evaluated with the numpy backend. :func:`make_sb3_vec_env` wraps it
+for stable-baselines3, which does not accept Gymnasium vector envs.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from . import episode
+from .backend import NUMPY
+from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SS, V, trim_state
+from .env import UTurnEnv, start_conditions
+from .simulate import N_SIM, STEER, TORQUE
+
+
+class UTurnVectorEnv(VectorEnv):
+    """``num_envs`` independent U-turn cars. Takes every argument of :class:`UTurnEnv` (same meaning) plus
+    ``num_envs``, ``max_episode_steps`` (truncation, 400 by default as for the registered id) and
+    ``autoreset_mode`` (Gymnasium's ``NEXT_STEP`` by default, or ``SAME_STEP``).
+
+    ``info`` holds arrays over the batch: ``state`` (N, 14), ``steer``, ``torque``, ``t``, the reward parts,
+    ``termination`` (integer codes, names in ``uturn_env.episode.TERMINATION_NAMES``) and, masked by
+    ``_manoeuvre_time`` etc., the finish values of the cars that finished in this step.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, *, max_episode_steps: int = 400,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
+                 **env_kwargs: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+        try:
+            self.autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError as err:
+            raise ValueError(f"unknown autoreset_mode {autoreset_mode!r}: allowed are 'NextStep', 'SameStep'") from err
+        if self.autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"unsupported autoreset_mode {autoreset_mode!r}: allowed are NEXT_STEP and SAME_STEP")
+        if render_mode is not None:
+            raise ValueError("the batched env does not render; use UTurnEnv(render_mode=...) for pictures")
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        # one scalar env validates the arguments and holds the model, road and integrator we share
+        self._template = UTurnEnv(**env_kwargs)
+        self.model, self.road = self._template.model, self._template.road
+        self.integrator = self._template.integrator
+        self.control_period = self._template.control_period
+        self.num_envs = int(num_envs)
+        self.max_episode_steps = max_episode_steps
+        self.render_mode = None
+        self.single_action_space = self._template.action_space
+        self.single_observation_space = self._template.observation_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+
+        n = self.num_envs
+        self._z = np.zeros((n, N_SIM))
+        self._next = np.zeros((n, N_SIM))
+        self._rates = np.zeros((n, 2))
+        self.time = np.zeros(n)
+        self.steps = np.zeros(n, dtype=np.int64)
+        self._needs_reset = np.zeros(n, dtype=bool)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
+        self._options: dict[str, Any] | None = None
+        self._start = np.array(trim_state(0.0, self.model) + [0.0, 0.0])
+
+    # ------------------------------------------------------------------ API
+    @property
+    def states(self) -> np.ndarray:
+        """(N, 14): the 14 states of every car, MODEL.md order, SI units (a copy)."""
+        return self._z[:, :N_STATES].copy()
+
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset all cars. ``seed``: an int (car i gets seed + i), a list of N seeds, or None.
+        ``options`` as for :meth:`UTurnEnv.reset`, plus ``reset_mask`` (bool array: reset only those cars)."""
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"reset_mask must be a bool array of shape ({self.num_envs},), got {mask.shape}")
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, got {seed!r}")
+            for i, s in enumerate(seeds):
+                if mask[i]:
+                    self._rngs[i] = seeding.np_random(s)[0]
+        self._options = options
+        self._reset_cars(np.flatnonzero(mask))
+        self._needs_reset[mask] = False
+        return self._observation(), self._info()
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        a = check_actions(actions, self.num_envs)
+        restart = np.flatnonzero(self._needs_reset) if self.autoreset_mode == AutoresetMode.NEXT_STEP else []
+        z, dt = self._z, self.control_period
+        steer_rate, torque_rate = episode.driver_rates(z[:, STEER], z[:, TORQUE], a[:, 0], a[:, 1],
+                                                       self.model.limits, dt, NUMPY)
+        self._rates[:, 0], self._rates[:, 1] = steer_rate, torque_rate
+        before = z.copy()
+        self.integrator.step(self._z, self._rates, self._next)
+        self._z, self._next = self._next, self._z
+        z = self._z
+        z[:, TORQUE] = np.where(z[:, TORQUE] > 0,
+                                np.minimum(z[:, TORQUE], episode.power_cap(z.T, self.model, NUMPY)), z[:, TORQUE])
+
+        finite = np.isfinite(z).all(axis=1)
+        z[~finite] = before[~finite]
+        code = np.where(finite, episode.termination(z.T, self.model, self.road, NUMPY), episode.DIVERGED)
+        finished = code == episode.FINISHED
+        frac = np.where(finished, episode.finish_fraction(before[:, SS], z[:, SS], self.road.length, NUMPY), 1.0)
+        elapsed = frac * dt
+        self.time += elapsed
+        self.steps += 1
+        length = self.road.length
+        progress = np.where(finite, np.minimum(z[:, SS], length) - np.minimum(before[:, SS], length), 0.0)
+        reward_time = -elapsed
+        reward_progress = self._template.progress_weight * progress / self._template.reference_speed
+        crashed = (code != episode.RUNNING) & ~finished
+        reward_penalty = np.where(crashed, -self._template.crash_penalty, 0.0)
+        reward = reward_time + reward_progress + reward_penalty
+        terminated = code != episode.RUNNING
+        truncated = ~terminated & (self.steps >= self.max_episode_steps)
+
+        info = self._info()
+        info.update(reward_time=reward_time, reward_progress=reward_progress, reward_penalty=reward_penalty,
+                    termination=code)
+        exit_values = before + frac[:, None] * (z - before)
+        for key, value in (("manoeuvre_time", self.time), ("exit_speed", exit_values[:, V]),
+                           ("exit_drift", exit_values[:, BETA]), ("exit_yaw_rate", exit_values[:, OMEGA]),
+                           ("exit_heading", exit_values[:, ALPHA])):
+            info[key] = np.where(finished, value, np.nan)
+            info["_" + key] = finished.copy()
+
+        if len(restart):  # NEXT_STEP autoreset: these cars ended last step; this step resets them
+            self._reset_cars(restart)
+            reward[restart] = 0.0
+            terminated[restart] = truncated[restart] = False
+            for key in ("reward_time", "reward_progress", "reward_penalty"):
+                info[key][restart] = 0.0
+            info["termination"][restart] = episode.RUNNING
+            for key in ("manoeuvre_time", "exit_speed", "exit_drift", "exit_yaw_rate", "exit_heading"):
+                info[key][restart], info["_" + key][restart] = np.nan, False
+            info.update({k: v for k, v in self._info().items() if k in ("state", "steer", "torque", "t")})
+        done = terminated | truncated
+        if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            self._needs_reset = done
+            return self._observation(), reward, terminated, truncated, info
+        # SAME_STEP: report the final observation and reset the finished cars now
+        final_obs = self._observation()
+        ended = np.flatnonzero(done)
+        if len(ended):
+            self._reset_cars(ended)
+            info["final_obs"] = final_obs
+            info["_final_obs"] = done.copy()
+            info["final_info"] = {k: v for k, v in info.items() if not k.startswith("final")}
+            info["_final_info"] = done.copy()
+        return self._observation(), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------------ helpers
+    def _reset_cars(self, index: np.ndarray | list[int]) -> None:
+        for i in index:
+            speed, offset, heading = start_conditions(self._options, self._rngs[i])
+            self._z[i, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading)
+            self._z[i, STEER] = self._z[i, TORQUE] = 0.0
+            self.time[i] = 0.0
+            self.steps[i] = 0
+
+    def _observation(self) -> np.ndarray:
+        return np.stack(episode.observe(self._z.T, self.model, self.road, NUMPY), axis=1).astype(np.float32)
+
+    def _info(self) -> dict[str, Any]:
+        return {"state": self._z[:, :N_STATES].copy(), "steer": self._z[:, STEER].copy(),
+                "torque": self._z[:, TORQUE].copy(), "t": self.time.copy()}
+
+
+def check_actions(actions: Any, num_envs: int) -> np.ndarray:
+    """Actions as a (N, 2) float64 array clipped to [-1, 1]; a clear error for a bad shape or NaN/inf."""
+    try:
+        arr = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"actions must be a ({num_envs}, 2) array of numbers, got {actions!r}") from err
+    if arr.shape != (num_envs, 2):
+        raise ValueError(f"actions must have shape ({num_envs}, 2), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise ValueError(f"actions must be finite, got {arr[tuple(bad)]!r} at index {tuple(int(i) for i in bad)}")
+    return np.clip(arr, -1.0, 1.0)
