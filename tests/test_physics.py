@@ -9,7 +9,7 @@ import pytest
 
 from uturn_env import TYRES, Layout, Road, Tyre, UTurnEnv, Vehicle, derivatives, make_model, trim_state
 from uturn_env.backend import MATH, NUMPY, CasadiOps
-from uturn_env.dynamics import BETA, N_STATES, OMEGA, SN, ALPHA, V
+from uturn_env.dynamics import ALPHA, BETA, N_STATES, OMEGA, SN, V
 from uturn_env.params import get_layout, get_tyre
 from uturn_env.road import U_TURN
 from uturn_env.simulate import N_SIM, Integrator

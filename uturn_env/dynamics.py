@@ -9,14 +9,16 @@ Departures from the paper, all of them numerical guards that are inactive in the
 
 * slips in the algebraic form sigma = (omega r - v) / (omega r) with omega r floored at 0.1 m/s (locked wheel);
 * V floored at 0.5 m/s in g/V (eq. 2) and V cos(beta) floored at 0.5 m/s in the relaxation rate (eqs. 19-22);
-* a braking torque fades as tanh(omega / 0.5 rad/s), so brakes stop a wheel but never spin it backwards
-  (the paper's torque would; the factor is exactly 1 above ~10 rad/s, i.e. wheel speed > 3 m/s);
-* 1 - sn K floored at 0.05 in the curvilinear coordinates (only reachable far off the road).
+* (in the simulator, not here) a braking torque stops a wheel but never spins it backwards: see
+  :func:`uturn_env.simulate.rk4_substep`;
+* 1 - sn K floored at 0.05 in the curvilinear coordinates (only reachable far off the road);
+* optionally (``guards.torque_switch_width`` > 0, the optimiser only) a smooth drive/brake torque split.
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from .backend import ops_for
 from .params import Model
@@ -31,15 +33,29 @@ N_STATES = 14
 MIN_ROAD_FACTOR = 0.05  # [-] floor of 1 - sn K (guard, far off the road only)
 
 
+def rear_share(torque: Any, model: Model, ops: Any) -> Any:
+    """kt of eq. 28: the layout's drive split while driving (gamma_t > 0), the brake split while braking.
+
+    An exact switch by default. With ``guards.torque_switch_width`` > 0 the switch is the smooth blend
+    brake + (drive - brake) (1 + tanh(gamma_t / width)) / 2, which the optimiser uses: the exact switch puts a kink
+    in kt gamma_t at gamma_t = 0 that stalls IPOPT's convergence wherever the optimal torque changes sign.
+    """
+    drive, brake = model.layout.drive_split, model.vehicle.brake_split
+    width = model.guards.torque_switch_width
+    if width > 0:
+        return brake + (drive - brake) * 0.5 * (1.0 + ops.tanh(torque / width))
+    return ops.if_else(torque > 0, drive, brake)
+
+
 def torque_split(torque: Any, model: Model, ops: Any) -> tuple[Any, Any]:
     """Rear and front axle torques (eq. 28): kt = layout split while driving, brake split while braking."""
-    kt = ops.if_else(torque > 0, model.layout.drive_split, model.vehicle.brake_split)
+    kt = rear_share(torque, model, ops)
     return kt * torque, (1.0 - kt) * torque
 
 
 def driven_spin(torque: Any, omega_rear: Any, omega_front: Any, model: Model, ops: Any) -> Any:
     """Torque-weighted axle spin kt omegaR + (1 - kt) omegaF [rad/s]: power = gamma_t * this * M g (eq. 33)."""
-    kt = ops.if_else(torque > 0, model.layout.drive_split, model.vehicle.brake_split)
+    kt = rear_share(torque, model, ops)
     return kt * omega_rear + (1.0 - kt) * omega_front
 
 
@@ -108,15 +124,11 @@ def derivatives(x: Sequence[Any], u: Sequence[Any], model: Model, curvature: Any
     # (3) yaw
     d_yaw_rate = mass * g / veh.yaw_inertia * (a * (f_front * cos_d + s_front * sin_d) - b * f_rear)
 
-    # (28) torque split; brakes fade on a (nearly) stopped wheel instead of reversing it (guard)
+    # (28) torque split; (4, 5) wheel spin
     torque_rear, torque_front = torque_split(torque, model, ops)
-    braking = torque < 0
-    fade_rear = ops.if_else(braking, ops.tanh(x[OMEGA_R] / guards.brake_fade_speed), 1.0)
-    fade_front = ops.if_else(braking, ops.tanh(x[OMEGA_F] / guards.brake_fade_speed), 1.0)
-    # (4, 5) wheel spin
     r = veh.wheel_radius
-    d_omega_rear = (torque_rear * fade_rear - r * s_rear) * mass * g / veh.axle_inertia
-    d_omega_front = (torque_front * fade_front - r * s_front) * mass * g / veh.axle_inertia
+    d_omega_rear = (torque_rear - r * s_rear) * mass * g / veh.axle_inertia
+    d_omega_front = (torque_front - r * s_front) * mass * g / veh.axle_inertia
 
     # (6-9) load transfer with the suspension lag
     long_force = s_front * cos_d - f_front * sin_d + s_rear

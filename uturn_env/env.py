@@ -63,25 +63,26 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     the engine power (eq. 33) inside the integrator and after each step.
 
     ## Observation Space
-    ``Box(-inf, inf, (27,), float32)``. Typical ranges are given; all entries are finite.
+    ``Box(low, high, (27,), float32)``; the bounds are far outside what a car on the road reaches and the
+    observation is clipped to them (only terminal states of crashed cars ever touch them).
 
     | Num | Observation | Min | Max | Unit |
     |-----|-------------|-----|-----|------|
-    | 0 | speed V / 30 m/s | 0 | ~1.3 | - |
-    | 1 | drift angle beta | -pi/2 | pi/2 | rad |
-    | 2 | yaw rate Omega / 2 rad/s | ~-1.5 | ~1.5 | - |
-    | 3 | rear longitudinal slip (omegaR r - Vx) / max(omegaR r, Vx, 1 m/s) | -1 | 1 | - |
-    | 4 | front longitudinal slip, same for the front axle | -1 | 1 | - |
-    | 5-8 | tyre forces fR, fF, sR, sF | -1 | 1 | M g |
-    | 9-10 | vertical loads nR, nF | 0 | 1 | M g |
-    | 11 | lateral offset sn / half-width (> 0 left) | -1 | 1 | - |
-    | 12-13 | rear / front axle offset (sn - b sin alpha, sn + a sin alpha) / half-width | -1 | 1 | - |
+    | 0 | speed V / 30 m/s | 0 | 5 | - |
+    | 1 | drift angle beta | -pi | pi | rad |
+    | 2 | yaw rate Omega / 2 rad/s | -10 | 10 | - |
+    | 3 | rear longitudinal slip (omegaR r - Vx) / max(omegaR r, Vx, 1 m/s) | -2 | 2 | - |
+    | 4 | front longitudinal slip, same for the front axle | -2 | 2 | - |
+    | 5-8 | tyre forces fR, fF, sR, sF | -5 | 5 | M g |
+    | 9-10 | vertical loads nR, nF | -1 | 2 | M g |
+    | 11 | lateral offset sn / half-width (> 0 left; the road is [-1, 1]) | -5 | 5 | - |
+    | 12-13 | rear / front axle offset (sn - b sin alpha, sn + a sin alpha) / half-width | -5 | 5 | - |
     | 14-15 | sin and cos of the heading alpha relative to the road | -1 | 1 | - |
     | 16 | steer delta / max_steer | -1 | 1 | - |
     | 17 | torque gamma_t / max_torque | min/max | 1 | - |
     | 18 | power-limit headroom (cap - gamma_t) / max_torque, clipped | 0 | 1 | - |
-    | 19 | distance to go / road length | 0 | 1 | - |
-    | 20-26 | road curvature K * 10 m at 0, 5, 10, 15, 20, 30, 40 m ahead | -1 | 1 | - |
+    | 19 | distance to go / road length | -1 | 2 | - |
+    | 20-26 | road curvature K * 10 m at 0, 5, 10, 15, 20, 30, 40 m ahead | -10 max K | 10 max K | - |
 
     The raw state is ``info["state"]`` (and ``env.unwrapped.state``): the 14 states in MODEL.md order and SI units;
     the driver state is ``info["steer"]`` [rad] and ``info["torque"]`` [m].
@@ -179,7 +180,9 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         self.integrator = Integrator(self.model, self.road, self.control_period, substeps, backend)
 
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (episode.OBSERVATION_SIZE,), np.float32)
+        low, high = episode.observation_bounds(self.model, self.road)
+        self.observation_space = spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
+        self._obs_low, self._obs_high = self.observation_space.low, self.observation_space.high
         self._z = np.zeros((1, N_SIM))
         self._rates = np.zeros((1, 2))
         self._next = np.zeros((1, N_SIM))
@@ -213,28 +216,29 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
         a0, a1 = check_action(action)
-        z, limits = self._z[0], self.model.limits
         dt = self.control_period
-        steer_rate, torque_rate = episode.driver_rates(z[STEER], z[TORQUE], a0, a1, limits, dt, MATH)
+        before = self._z[0].tolist()
+        steer_rate, torque_rate = episode.driver_rates(before[STEER], before[TORQUE], a0, a1, self.model.limits,
+                                                       dt, MATH)
         self._rates[0, 0], self._rates[0, 1] = steer_rate, torque_rate
-        before = z.copy()
         self.integrator.step(self._z, self._rates, self._next)
         self._z, self._next = self._next, self._z
-        z = self._z[0]
+        z = self._z[0].tolist()
         if z[TORQUE] > 0:  # the engine cannot deliver more than its power (eq. 33): no wind-up of gamma_t
             z[TORQUE] = min(z[TORQUE], episode.power_cap(z, self.model, MATH))
+            self._z[0, TORQUE] = z[TORQUE]
 
-        finite = bool(np.isfinite(z).all())
+        finite = all(map(math.isfinite, z))
         code = episode.termination(z, self.model, self.road, MATH) if finite else episode.DIVERGED
         info_extra: dict[str, Any] = {}
         elapsed = dt
         if code == episode.FINISHED:
             frac = episode.finish_fraction(before[SS], z[SS], self.road.length, MATH)
             elapsed = frac * dt
-            exit_values = before + frac * (z - before)
-            info_extra = {"manoeuvre_time": self.time + elapsed, "exit_speed": float(exit_values[V]),
-                          "exit_drift": float(exit_values[BETA]), "exit_yaw_rate": float(exit_values[OMEGA]),
-                          "exit_heading": float(exit_values[ALPHA])}
+            exit_values = [b + frac * (a - b) for a, b in zip(z, before)]
+            info_extra = {"manoeuvre_time": self.time + elapsed, "exit_speed": exit_values[V],
+                          "exit_drift": exit_values[BETA], "exit_yaw_rate": exit_values[OMEGA],
+                          "exit_heading": exit_values[ALPHA]}
         self.time += elapsed
         length = self.road.length
         progress = (min(z[SS], length) - min(before[SS], length)) if finite else 0.0
@@ -272,7 +276,8 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------------ helpers
     def _observation(self) -> np.ndarray:
-        return np.array(episode.observe(self._z[0], self.model, self.road, MATH), dtype=np.float32)
+        obs = np.array(episode.observe(self._z[0].tolist(), self.model, self.road, MATH), dtype=np.float32)
+        return np.clip(obs, self._obs_low, self._obs_high, out=obs)
 
     def _info(self) -> dict[str, Any]:
         z = self._z[0]

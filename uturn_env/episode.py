@@ -8,7 +8,8 @@ the road boundaries (eqs. 34-35), the finish interpolation and the termination r
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from .dynamics import ALPHA, BETA, F_F, F_R, N_F, N_R, OMEGA, OMEGA_F, OMEGA_R, S_F, S_R, SN, SS, V
 from .params import DriverLimits, Model
@@ -43,6 +44,18 @@ OBSERVATION_LABELS = (
     ("distance to go / road length", "-"),
 ) + tuple((f"curvature K(ss + {d:g} m) * 10 m", "-") for d in PREVIEW_DISTANCES)
 OBSERVATION_SIZE = len(OBSERVATION_LABELS)
+
+
+def observation_bounds(model: Model, road: Road) -> tuple[list[float], list[float]]:
+    """Finite (low, high) of every observation entry; observations are clipped to them (far outside the range
+    any car on the road reaches, so clipping only acts on terminal states of crashed cars)."""
+    k_max = max(max(abs(k) for _, k in road.segments) * CURVATURE_SCALE, 1.0)
+    torque_low = model.limits.min_torque / model.limits.max_torque
+    low = [0.0, -math.pi, -10.0, -2.0, -2.0] + [-5.0] * 4 + [-1.0, -1.0] + [-5.0] * 3 + [-1.0, -1.0]
+    high = [5.0, math.pi, 10.0, 2.0, 2.0] + [5.0] * 4 + [2.0, 2.0] + [5.0] * 3 + [1.0, 1.0]
+    low += [-1.0, torque_low, 0.0, -1.0] + [-k_max] * len(PREVIEW_DISTANCES)
+    high += [1.0, 1.0, 1.0, 2.0] + [k_max] * len(PREVIEW_DISTANCES)
+    return low, high
 
 
 def driver_rates(steer: Any, torque: Any, action0: Any, action1: Any, limits: DriverLimits, dt: float,

@@ -150,9 +150,9 @@ class Guards:
 
     min_speed: float = 0.5  # [m/s] floor of V in g/V (eq. 2) and of the relaxation speed V cos(beta) (eqs. 19-22)
     min_wheel_speed: float = 0.1  # [m/s] floor of omega r in the slip denominators (eq. 14, locked wheel)
-    brake_fade_speed: float = 0.5  # [rad/s] below ~3x this spin a braking torque fades (brakes cannot reverse a wheel)
     slip_epsilon: float = 1e-8  # [-] sigma = sqrt(sx^2 + sy^2 + eps^2): smooth at zero slip, exact to 1e-16 elsewhere
     min_axle_speed: float = 1.0  # [rad/s] floor of the driven spin in the power limit (eq. 33)
+    torque_switch_width: float = 0.0  # [m] 0: exact drive/brake switch of kt (eq. 28); > 0: tanh blend (optimiser)
 
 
 GUARDS = Guards()

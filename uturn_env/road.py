@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -42,12 +43,12 @@ class Road:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"Road.{name} must be a finite number > 0 m, got {value!r}")
 
-    @property
+    @cached_property
     def length(self) -> float:
         """[m] distance along the centre line from start to finish."""
         return float(sum(length for length, _ in self.segments))
 
-    @property
+    @cached_property
     def breakpoints(self) -> tuple[float, ...]:
         """[m] the ss values where the curvature jumps (segment ends, finish excluded)."""
         ends = np.cumsum([length for length, _ in self.segments])
@@ -55,12 +56,17 @@ class Road:
 
     def curvature(self, ss: Any, ops: Any = NUMPY) -> Any:
         """K(ss) [1/m]; segment i holds on [start_i, end_i). Before the start: first K; past the finish: last K."""
-        curvatures = [c for _, c in self.segments]
-        k = curvatures[0] + 0.0 * ss
-        for s_jump, k_before, k_after in zip(self.breakpoints, curvatures[:-1], curvatures[1:]):
-            if k_after != k_before:
-                k = k + (k_after - k_before) * ops.heaviside(ss - s_jump)
+        k = self._jumps[0] + 0.0 * ss
+        for s_jump, change in self._jumps[1]:
+            k = k + change * ops.heaviside(ss - s_jump)
         return k
+
+    @cached_property
+    def _jumps(self) -> tuple[float, tuple[tuple[float, float], ...]]:
+        curvatures = [float(c) for _, c in self.segments]
+        changes = tuple((s, after - before) for s, before, after in
+                        zip(self.breakpoints, curvatures[:-1], curvatures[1:]) if after != before)
+        return curvatures[0], changes
 
     def centre_line(self, ss: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Global (x, y, heading) of the centre line at ss [m]: start at the origin heading +x."""

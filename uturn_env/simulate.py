@@ -20,8 +20,9 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +43,12 @@ def augmented_derivatives(z: Sequence[Any], rates: Sequence[Any], model: Model, 
 
 
 def rk4_substep(z: Sequence[Any], rates: Sequence[Any], h: float, model: Model, road: Road, ops: Any) -> list[Any]:
-    """One classical Runge-Kutta step of length h [s]."""
+    """One classical Runge-Kutta step of length h [s], then the brake lock.
+
+    Brake lock (a departure from the paper's eqs. 4-5, which would let a braking torque spin a wheel backwards):
+    while braking, a wheel that was turning forwards stops at omega = 0 instead of crossing it, the way a friction
+    brake locks a wheel. A projection, not a stiff smooth term, so the equations stay exact everywhere else.
+    """
     k1 = augmented_derivatives(z, rates, model, road, ops)
     z2 = [zi + 0.5 * h * ki for zi, ki in zip(z, k1)]
     k2 = augmented_derivatives(z2, rates, model, road, ops)
@@ -50,7 +56,11 @@ def rk4_substep(z: Sequence[Any], rates: Sequence[Any], h: float, model: Model, 
     k3 = augmented_derivatives(z3, rates, model, road, ops)
     z4 = [zi + h * ki for zi, ki in zip(z, k3)]
     k4 = augmented_derivatives(z4, rates, model, road, ops)
-    return [zi + h / 6.0 * (a + 2.0 * b + 2.0 * c + d) for zi, a, b, c, d in zip(z, k1, k2, k3, k4)]
+    out = [zi + h / 6.0 * (a + 2.0 * b + 2.0 * c + d) for zi, a, b, c, d in zip(z, k1, k2, k3, k4)]
+    for i in (OMEGA_R, OMEGA_F):
+        locks = (out[TORQUE] < 0) * (z[i] >= 0)
+        out[i] = ops.if_else(locks, ops.fmax(out[i], 0.0), out[i])
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------- C backend
@@ -88,7 +98,7 @@ int uturn_batch(long n, int n_sub, const double* z, const double* rates, double*
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, Any] = {}
-_SOURCE_VERSION = "4"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
+_SOURCE_VERSION = "5"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
 
 
 def cache_dir() -> Path:

@@ -8,11 +8,9 @@ for stable-baselines3, which does not accept Gymnasium vector envs.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -180,7 +178,8 @@ class UTurnVectorEnv(VectorEnv):
             self.steps[i] = 0
 
     def _observation(self) -> np.ndarray:
-        return np.stack(episode.observe(self._z.T, self.model, self.road, NUMPY), axis=1).astype(np.float32)
+        obs = np.stack(episode.observe(self._z.T, self.model, self.road, NUMPY), axis=1).astype(np.float32)
+        return np.clip(obs, self.single_observation_space.low, self.single_observation_space.high, out=obs)
 
     def _info(self) -> dict[str, Any]:
         return {"state": self._z[:, :N_STATES].copy(), "steer": self._z[:, STEER].copy(),
@@ -199,3 +198,63 @@ def check_actions(actions: Any, num_envs: int) -> np.ndarray:
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"actions must be finite, got {arr[tuple(bad)]!r} at index {tuple(int(i) for i in bad)}")
     return np.clip(arr, -1.0, 1.0)
+
+
+def make_sb3_vec_env(num_envs: int = 1, seed: int | None = None, **env_kwargs: Any) -> Any:
+    """A stable-baselines3 ``VecEnv`` over :class:`UTurnVectorEnv` (SB3 does not accept Gymnasium vector envs).
+
+    SB3 semantics: finished cars are reset in the same step, their last observation is in
+    ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` marks a truncation; the finish
+    values (``manoeuvre_time``, ``exit_speed``, ...) and ``termination`` name are in ``infos[i]`` at the end.
+    """
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+    class SB3UTurnVecEnv(VecEnv):
+        def __init__(self) -> None:
+            self.venv = UTurnVectorEnv(num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
+            super().__init__(self.venv.num_envs, self.venv.single_observation_space, self.venv.single_action_space)
+            self._actions = np.zeros((self.num_envs, 2))
+            if seed is not None:
+                self.seed(seed)
+
+        def reset(self) -> np.ndarray:
+            seeds = None if all(s is None for s in self._seeds) else self._seeds
+            options = self._options[0] if self._options and self._options[0] else None
+            obs, _ = self.venv.reset(seed=seeds, options=options)
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = actions
+
+        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            obs, reward, terminated, truncated, info = self.venv.step(self._actions)
+            done = terminated | truncated
+            infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+            for i in np.flatnonzero(done):
+                entry = {"terminal_observation": info["final_obs"][i],
+                         "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                         "termination": episode.TERMINATION_NAMES[int(info["termination"][i])]}
+                if info["_manoeuvre_time"][i]:
+                    for key in ("manoeuvre_time", "exit_speed", "exit_drift", "exit_yaw_rate", "exit_heading"):
+                        entry[key] = float(info[key][i])
+                infos[i] = entry
+            return obs, reward.astype(np.float32), done, infos
+
+        def close(self) -> None:
+            self.venv.close()
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            return [getattr(self.venv._template, attr_name) for _ in self._get_indices(indices)]
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            raise AttributeError(f"cannot set {attr_name!r}: the batched U-turn env shares one configuration")
+
+        def env_method(self, method_name: str, *args: Any, indices: Any = None, **kwargs: Any) -> list[Any]:
+            method = getattr(self.venv._template, method_name)
+            return [method(*args, **kwargs) for _ in self._get_indices(indices)]
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            return [False for _ in self._get_indices(indices)]
+
+    return SB3UTurnVecEnv()

@@ -1,0 +1,217 @@
+"""UTurnEnv: Gymnasium API, registration, rewards, episode ends, integrator accuracy, bad input."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import uturn_env
+from uturn_env import RANDOM_START, UTurnEnv, UTurnVectorEnv
+from uturn_env.drivers import PathFollower
+
+CELLS = [(t, lay) for t in (1, 2, 3, 4) for lay in ("fwd", "rwd", "awd")]
+
+
+@pytest.mark.parametrize("tyre,layout", CELLS)
+def test_check_env_no_warnings(tyre, layout):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(UTurnEnv(tyre, layout), skip_render_check=True)
+
+
+def test_registration():
+    env = gym.make("uturn_env:UTurn-v0", tyre=4, layout="awd")
+    assert env.unwrapped.model.tyre.name == "gravel" and env.unwrapped.model.layout.drive_split == 0.5
+    assert env.spec.max_episode_steps == uturn_env.MAX_EPISODE_STEPS
+    env = gym.make("UTurn-v0", tyre=1, layout="fwd")
+    assert env.unwrapped.model.layout.name == "fwd"
+    venv = gym.make_vec("uturn_env:UTurn-v0", num_envs=3, tyre=2, layout="rwd")
+    assert isinstance(venv, UTurnVectorEnv) and venv.num_envs == 3
+    assert venv.max_episode_steps == uturn_env.MAX_EPISODE_STEPS and venv.model.tyre.name == "wet asphalt"
+
+
+def drive(env, driver, seed=0, options=None):
+    obs, info = env.reset(seed=seed, options=options)
+    total, steps = 0.0, 0
+    actions = []
+    while True:
+        action = driver(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += reward
+        steps += 1
+        if terminated or truncated:
+            return total, info, np.array(actions)
+
+
+def test_finished_return_is_minus_time_plus_constant():
+    env = UTurnEnv(3, "awd")
+    total, info, _ = drive(env, PathFollower(tyre=3))
+    assert info["termination"] == "finished"
+    constant = env.progress_weight * env.road.length / env.reference_speed
+    assert total == pytest.approx(-info["manoeuvre_time"] + constant, abs=1e-9)
+    assert constant == pytest.approx(4.5708, abs=1e-4)
+    # the finish time is interpolated inside the last step
+    assert 0 < info["manoeuvre_time"] - (info["t"] - 0.05) <= 0.05 + 1e-12
+    assert info["manoeuvre_time"] == pytest.approx(info["t"])
+    for key in ("exit_speed", "exit_drift", "exit_yaw_rate", "exit_heading"):
+        assert math.isfinite(info[key])
+    # without shaping the return is exactly -T
+    env0 = UTurnEnv(3, "awd", progress_weight=0.0)
+    total0, info0, _ = drive(env0, PathFollower(tyre=3))
+    assert total0 == pytest.approx(-info0["manoeuvre_time"], abs=1e-12)
+
+
+def test_halving_the_step_changes_the_finish_time_by_less_than_0p1_percent():
+    coarse = UTurnEnv(3, "awd", substeps=5)
+    _, info, actions = drive(coarse, PathFollower(tyre=3))
+    assert info["termination"] == "finished"
+    times = []
+    for substeps in (5, 10, 20):
+        env = UTurnEnv(3, "awd", substeps=substeps)
+        env.reset(seed=0)
+        for a in actions:
+            _, _, terminated, _, step_info = env.step(a)
+            if terminated:
+                break
+        assert step_info["termination"] == "finished"
+        times.append(step_info["manoeuvre_time"])
+    assert times[0] == pytest.approx(info["manoeuvre_time"], abs=1e-12)
+    assert abs(times[1] - times[0]) / times[1] < 1e-3
+    assert abs(times[2] - times[1]) / times[2] < 1e-3
+
+
+def test_off_road_terminates_with_penalty():
+    env = UTurnEnv(1, "awd")
+    env.reset(seed=0)
+    for _ in range(400):  # full throttle, no steering: leaves the road at the arc
+        _, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0]))
+        if terminated:
+            break
+    assert info["termination"] == "off_road"
+    assert info["reward_penalty"] == -env.crash_penalty
+    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"] - env.crash_penalty)
+    # the car is off the road: its front axle is beyond the outer (right) edge or the left one
+    s = info["state"]
+    front = s[12] + env.model.vehicle.cg_to_front * math.sin(s[13])
+    rear = s[12] - env.model.vehicle.cg_to_rear * math.sin(s[13])
+    assert max(abs(front), abs(rear)) > 5.0
+
+
+def test_stall_and_truncation():
+    straight = uturn_env.Road(segments=((500.0, 0.0),))
+    env = gym.make("UTurn-v0", tyre=1, layout="awd", road=straight)
+    env.reset(seed=0)
+    for _ in range(400):  # brake hard and hold: the car stops
+        _, _, terminated, truncated, info = env.step(np.array([0.0, -1.0]))
+        if terminated or truncated:
+            break
+    assert terminated and info["termination"] == "stalled"
+    env = gym.make("UTurn-v0", tyre=1, layout="awd", max_episode_steps=10)
+    env.reset(seed=0)
+    for _ in range(10):
+        _, _, terminated, truncated, _ = env.step(np.array([0.0, 0.0]))
+    assert truncated and not terminated
+
+
+def test_start_state_is_table3():
+    env = UTurnEnv(2, "fwd")
+    obs, info = env.reset(seed=0)
+    s = info["state"]
+    assert s[0] == pytest.approx(55 / 3.6)
+    assert s[3] == pytest.approx(s[0] / 0.28) and s[4] == pytest.approx(s[0] / 0.28)
+    assert s[9] == pytest.approx(0.96 / 2.49) and s[10] == pytest.approx(1.53 / 2.49)
+    assert np.all(s[[1, 2, 5, 6, 7, 8, 11, 12, 13]] == 0)
+    assert info["steer"] == 0 and info["torque"] == 0
+    assert env.observation_space.contains(obs)
+
+
+def test_seeded_random_starts_are_reproducible():
+    env = UTurnEnv(4, "awd")
+    a, _ = env.reset(seed=5, options=RANDOM_START)
+    b, _ = env.reset(seed=5, options=RANDOM_START)
+    c, _ = env.reset(seed=6, options=RANDOM_START)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    s = env.state
+    assert abs(s[0] - 55 / 3.6) <= 1.0 and abs(s[12]) <= 0.5 and abs(s[13]) <= 0.05
+    d, _ = env.reset(seed=5)
+    assert env.state[0] == pytest.approx(55 / 3.6)  # randomisation is off by default
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"tyre": 5}, "unknown tyre 5"),
+    ({"layout": "xwd"}, "unknown layout 'xwd'"),
+    ({"max_steer_rate": -1.0}, "max_steer_rate must be > 0"),
+    ({"max_steer": float("nan")}, "max_steer must be a finite number"),
+    ({"control_period": 0.0}, "control_period must be a finite number > 0"),
+    ({"substeps": 0}, "substeps must be an integer >= 1"),
+    ({"render_mode": "ascii"}, "unknown render_mode 'ascii'"),
+    ({"backend": "gpu"}, "unknown backend 'gpu'"),
+    ({"crash_penalty": -1}, "crash_penalty must be"),
+])
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        UTurnEnv(**kwargs)
+
+
+@pytest.mark.parametrize("action,match", [
+    (np.array([0.0]), r"shape \(2,\)"),
+    (np.array([[0.0, 1.0]]), r"shape \(2,\)"),
+    (np.array([np.nan, 0.0]), "must be finite"),
+    (np.array([0.0, np.inf]), "must be finite"),
+    ("fast", "must be 2 numbers"),
+])
+def test_bad_actions(action, match):
+    env = UTurnEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(action)
+
+
+def test_bad_reset_options():
+    env = UTurnEnv()
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"sped": 3})
+    with pytest.raises(ValueError, match="start speed must be"):
+        env.reset(options={"speed": 0.5})
+
+
+def test_rate_limits_and_power_limit():
+    env = UTurnEnv(1, "rwd")
+    env.reset(seed=0)
+    for _ in range(30):  # 1.5 s of full steer rate: delta saturates at max_steer
+        env.step(np.array([1.0, 1.0]))
+    lim, model = env.model.limits, env.model
+    assert env.sim_state[14] == pytest.approx(lim.max_steer)
+    z = env.sim_state
+    power = z[15] * z[3] * model.vehicle.mass * model.vehicle.g  # RWD: all torque on the rear axle
+    assert power <= model.vehicle.max_power * (1 + 1e-9)
+    env.reset(seed=0)
+    env.step(np.array([0.5, 0.0]))
+    assert env.sim_state[14] == pytest.approx(0.5 * lim.max_steer_rate * 0.05)
+    env2 = UTurnEnv(1, "rwd", max_steer_rate=0.5)
+    env2.reset(seed=0)
+    env2.step(np.array([1.0, 0.0]))
+    assert env2.sim_state[14] == pytest.approx(0.5 * 0.05)
+
+
+def test_info_reward_parts_sum():
+    env = UTurnEnv(1, "awd")
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.array([0.2, 0.5]))
+    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"] + info["reward_penalty"])
+    assert info["reward_time"] == -0.05
+    assert info["reward_progress"] == pytest.approx((info["state"][11]) / env.reference_speed)
+
+
+def test_custom_road_without_touching_physics():
+    from uturn_env import Road
+
+    chicane = Road(segments=((20.0, 0.0), (10.0, 1 / 15), (10.0, -1 / 15), (20.0, 0.0)), name="chicane")
+    env = UTurnEnv(3, "awd", road=chicane)
+    total, info, _ = drive(env, PathFollower(tyre=3))
+    assert info["termination"] == "finished"
+    assert total == pytest.approx(-info["manoeuvre_time"] + chicane.length / env.reference_speed, abs=1e-9)

@@ -1,0 +1,569 @@
+"""Minimum-time U-turn as an optimal-control problem: direct collocation with CasADi and IPOPT.
+
+The problem (MODEL.md §3-§8) is transcribed with the distance along the road ``ss`` as the independent variable,
+so the free final time becomes a state ``t`` with dt/dss = 1 / (dss/dt) = (1 - sn K) / (V cos(alpha + beta)):
+
+* variables: the 13 vehicle states other than ss, the driver states delta [rad] and gamma_t [m], and t [s], at every
+  mesh node and collocation point; the controls are the steer and torque rates, constant on each mesh interval;
+* objective: t at the finish line ss = L (eq. 29);
+* dynamics: dx/dss = (dx/dt) / (dss/dt) with dx/dt from :func:`uturn_env.dynamics.derivatives` -- the same lines the
+  env integrates; orthogonal collocation (Radau by default) of a chosen degree on each interval;
+* path constraints: |delta| <= delta_max, gamma_t in [min_torque, max_torque] and the rate limits (eqs. 30-32), the
+  engine power gamma_t * driven_spin * M g <= Pmax (eq. 33), both axle centres on the road (eqs. 34-35);
+* boundary conditions (Table 3): the 55 km/h trim state with delta = gamma_t = 0 at ss = 0; beta = Omega = alpha = 0
+  at ss = L, everything else free;
+* initial guess: a friction-limited speed profile along the centre line, or a previous :class:`OCPResult`
+  interpolated on ss (``warm_start``);
+* solve: IPOPT with the exact Hessian of the SX-expanded problem;
+* results: :class:`OCPResult`, with time-domain interpolation, ``save``/``load`` and a replay driver for the env.
+
+Mesh nodes sit on the curvature jumps of the road (``road.breakpoints``) and K is evaluated once per interval at its
+midpoint, so the collocation polynomials never see the discontinuity.
+
+>>> result = solve(4, "awd", mesh=20, degree=2)  # doctest: +SKIP
+>>> result.success, round(result.manoeuvre_time, 2)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time as _time
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .backend import NUMPY, CasadiOps
+from .dynamics import (
+    ALPHA,
+    BETA,
+    F_F,
+    F_R,
+    N_F,
+    N_R,
+    N_STATES,
+    OMEGA,
+    OMEGA_F,
+    OMEGA_R,
+    S_F,
+    S_R,
+    SN,
+    SS,
+    STATE_NAMES,
+    V,
+    derivatives,
+    driven_spin,
+    trim_state,
+)
+from .params import TYRES, DriverLimits, Layout, LayoutLike, Model, Tyre, TyreLike, Vehicle, make_model
+from .road import U_TURN, Road
+
+START_SPEED = 55.0 / 3.6  # [m/s] Table 3
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+TRANSCRIPTIONS = ("radau", "legendre")
+FILE_FORMAT = 1  # version of the .npz layout written by OCPResult.save
+
+#: OCP state vector: the vehicle states other than ss (which is the independent variable), then the driver, then t.
+VEHICLE_STATES = tuple(i for i in range(N_STATES) if i != SS)
+OCP_NAMES = tuple(STATE_NAMES[i] for i in VEHICLE_STATES) + ("steer", "torque", "t")
+N_OCP = len(OCP_NAMES)
+I_STEER, I_TORQUE, I_TIME = N_OCP - 3, N_OCP - 2, N_OCP - 1
+#: Names of the trajectories an OCPResult holds on its points (the 14 states, then delta and gamma_t).
+TRAJECTORY_NAMES = STATE_NAMES + ("steer", "torque")
+
+
+# ------------------------------------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class OCPResult:
+    """One solved (or failed) cell. Arrays are on the solution points: mesh nodes and collocation points, in ss order.
+
+    ``success`` is True only for IPOPT's ``Solve_Succeeded`` and ``Solved_To_Acceptable_Level`` (the acceptable
+    level is IPOPT's: tolerances 1e-6 on the scaled problem over 15 iterations), so a failed solve never passes for
+    an optimum; ``manoeuvre_time`` is then the last iterate's and must not be used.
+    """
+
+    tyre: int | str  # Table 1 number (1-4), or the name of a custom Tyre
+    layout: str  # "fwd", "rwd", "awd", or a custom Layout's name
+    manoeuvre_time: float  # [s] t at ss = L
+    exit_speed: float  # [m/s] V at ss = L
+    status: str  # IPOPT return_status
+    success: bool
+    iterations: int
+    wall_time: float  # [s] NLP build + solve
+    ss: np.ndarray  # [m] (P,) solution points
+    t: np.ndarray  # [s] (P,) time at the points
+    states: np.ndarray  # (P, 14) MODEL.md states (STATE_NAMES), SI units
+    steer: np.ndarray  # [rad] (P,) delta
+    torque: np.ndarray  # [m] (P,) gamma_t
+    mesh: np.ndarray  # [m] (N + 1,) interval boundaries
+    steer_rate: np.ndarray  # [rad/s] (N,) d(delta)/dt on each interval
+    torque_rate: np.ndarray  # [m/s] (N,) d(gamma_t)/dt on each interval
+    limits: DriverLimits = field(default_factory=DriverLimits)
+    degree: int = 3
+    transcription: str = "radau"
+
+    def state(self, name: str) -> np.ndarray:
+        """One trajectory by name: a MODEL.md state (STATE_NAMES), ``steer`` or ``torque``."""
+        if name == "steer":
+            return self.steer
+        if name == "torque":
+            return self.torque
+        if name not in STATE_NAMES:
+            raise ValueError(f"unknown trajectory {name!r}: allowed are {', '.join(TRAJECTORY_NAMES)}")
+        return self.states[:, STATE_NAMES.index(name)]
+
+    def at_time(self, t: Any) -> dict[str, np.ndarray]:
+        """All trajectories linearly interpolated at time(s) t [s] (held at the ends), plus the rates held per
+        interval. Keys: STATE_NAMES, ``steer``, ``torque``, ``steer_rate``, ``torque_rate``."""
+        t = np.asarray(t, dtype=float)
+        out = {name: np.interp(t, self.t, self.states[:, i]) for i, name in enumerate(STATE_NAMES)}
+        out["steer"] = np.interp(t, self.t, self.steer)
+        out["torque"] = np.interp(t, self.t, self.torque)
+        t_mesh = np.interp(self.mesh, self.ss, self.t)
+        k = np.clip(np.searchsorted(t_mesh, t, side="right") - 1, 0, len(self.steer_rate) - 1)
+        out["steer_rate"], out["torque_rate"] = self.steer_rate[k], self.torque_rate[k]
+        return out
+
+    def at_ss(self, ss: Any) -> np.ndarray:
+        """The 16 OCP variables (OCP_NAMES order) linearly interpolated at distance(s) ss [m]."""
+        ss = np.asarray(ss, dtype=float)
+        cols = [self.states[:, i] for i in VEHICLE_STATES] + [self.steer, self.torque, self.t]
+        return np.stack([np.interp(ss, self.ss, c) for c in cols], axis=-1)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the result to ``path`` (.npz) atomically: a temporary file in the same folder, then a rename."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {name: getattr(self, name) for name in _ARRAY_FIELDS}
+        scalars = {name: np.asarray(getattr(self, name)) for name in _SCALAR_FIELDS}
+        limits = np.array([getattr(self.limits, k) for k in _LIMIT_FIELDS])
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, format=np.asarray(FILE_FORMAT), state_names=np.asarray(STATE_NAMES),
+                         limits=limits, **arrays, **scalars)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise
+        return path
+
+
+_ARRAY_FIELDS = ("ss", "t", "states", "steer", "torque", "mesh", "steer_rate", "torque_rate")
+_SCALAR_FIELDS = ("tyre", "layout", "manoeuvre_time", "exit_speed", "status", "success", "iterations", "wall_time",
+                  "degree", "transcription")
+_LIMIT_FIELDS = ("max_steer", "max_steer_rate", "max_torque_rate", "max_torque", "min_torque")
+
+
+def load(path: str | os.PathLike) -> OCPResult:
+    """Read an :class:`OCPResult` written by :meth:`OCPResult.save`; ValueError on a corrupt or foreign file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no OCP result at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            content = {k: data[k] for k in data.files}
+    except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, ValueError ...
+        raise ValueError(f"{path} is not a readable OCP result (.npz): {err}") from err
+    missing = [k for k in ("format", "state_names", "limits", *_ARRAY_FIELDS, *_SCALAR_FIELDS) if k not in content]
+    if missing:
+        raise ValueError(f"{path} is not an OCP result: missing {', '.join(missing)}")
+    if int(content["format"]) != FILE_FORMAT:
+        raise ValueError(f"{path} has file format {int(content['format'])}; this version reads format {FILE_FORMAT}")
+    if tuple(str(s) for s in content["state_names"]) != STATE_NAMES:
+        raise ValueError(f"{path} stores states {list(content['state_names'])}, expected {list(STATE_NAMES)}")
+    n_points = content["ss"].shape[0]
+    if content["states"].shape != (n_points, N_STATES) or any(content[k].shape != (n_points,)
+                                                               for k in ("t", "steer", "torque")):
+        raise ValueError(f"{path}: inconsistent array shapes")
+    tyre_value = content["tyre"].item()
+    scalars = {k: content[k].item() for k in _SCALAR_FIELDS}
+    scalars["tyre"] = int(tyre_value) if isinstance(tyre_value, (int, np.integer)) else str(tyre_value)
+    scalars["status"], scalars["layout"] = str(scalars["status"]), str(scalars["layout"])
+    scalars["transcription"] = str(scalars["transcription"])
+    scalars["success"], scalars["iterations"], scalars["degree"] = (bool(scalars["success"]),
+                                                                    int(scalars["iterations"]), int(scalars["degree"]))
+    limits = DriverLimits(**{k: float(v) for k, v in zip(_LIMIT_FIELDS, content["limits"])})
+    return OCPResult(limits=limits, **scalars, **{k: np.asarray(content[k], dtype=float) for k in _ARRAY_FIELDS})
+
+
+def optimum_path(tyre: int, layout: str) -> Path:
+    """Where the shipped optimum of a cell lives: ``uturn_env/data/optima/tyre{T}_{layout}.npz``."""
+    return Path(str(resources.files("uturn_env"))) / "data" / "optima" / f"tyre{tyre}_{layout}.npz"
+
+
+def load_optimum(tyre: int, layout: str) -> OCPResult:
+    """The shipped minimum-time solution of one of the 12 cells (default limits, U-turn)."""
+    if isinstance(tyre, bool) or tyre not in TYRES:
+        raise ValueError(f"unknown tyre {tyre!r}: allowed are 1, 2, 3, 4")
+    if not isinstance(layout, str) or layout.lower() not in ("fwd", "rwd", "awd"):
+        raise ValueError(f"unknown layout {layout!r}: allowed are 'fwd', 'rwd', 'awd'")
+    path = optimum_path(int(tyre), layout.lower())
+    if not path.is_file():
+        raise FileNotFoundError(f"no shipped optimum for tyre {tyre} {layout}: {path} is missing; "
+                                "generate it with `python -m eval.solve_ocp --all`")
+    return load(path)
+
+
+# ------------------------------------------------------------------------------------------------------- mesh
+def make_mesh(road: Road, mesh: int | float) -> np.ndarray:
+    """Interval boundaries [m] with a node on every curvature jump.
+
+    ``mesh`` is either the number of intervals (int, shared among the segments in proportion to their length, at
+    least one each) or the largest interval length in metres (float).
+    """
+    if isinstance(mesh, bool) or not isinstance(mesh, (int, float)) or not math.isfinite(mesh) or mesh <= 0:
+        raise ValueError(f"mesh must be a number of intervals (int >= {len(road.segments)}) or a spacing in m "
+                         f"(float > 0), got {mesh!r}")
+    lengths = [length for length, _ in road.segments]
+    if isinstance(mesh, int):
+        if mesh < len(lengths):
+            raise ValueError(f"mesh must have at least one interval per road segment ({len(lengths)}), got {mesh}")
+        counts = [max(1, round(mesh * length / road.length)) for length in lengths]
+    else:
+        counts = [max(1, math.ceil(length / mesh - 1e-9)) for length in lengths]
+    edges = np.concatenate([[0.0], np.cumsum(lengths)])
+    parts = [np.linspace(edges[i], edges[i + 1], n + 1)[:-1] for i, n in enumerate(counts)]
+    return np.concatenate(parts + [[road.length]])
+
+
+def collocation_coefficients(degree: int, transcription: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(tau, C, D): points in [0, 1] (tau[0] = 0), derivative matrix C[r, k] = dL_r/dtau(tau_k), end weights D."""
+    import casadi as ca
+
+    tau = np.array([0.0] + list(ca.collocation_points(degree, transcription)))
+    if transcription == "radau":
+        tau[-1] = 1.0
+    n = degree + 1
+    c_mat, d_vec = np.zeros((n, n)), np.zeros(n)
+    for r in range(n):
+        basis = np.poly1d([1.0])
+        for k in range(n):
+            if k != r:
+                basis *= np.poly1d([1.0, -tau[k]]) / (tau[r] - tau[k])
+        d_vec[r] = basis(1.0)
+        deriv = np.polyder(basis)
+        c_mat[r] = [deriv(tau[k]) for k in range(n)]
+    return tau, c_mat, d_vec
+
+
+# ------------------------------------------------------------------------------------------------------- scaling
+def _scales(model: Model) -> np.ndarray:
+    """Typical magnitude of each OCP variable: the NLP works on x / scale, all O(1)."""
+    s = np.ones(N_OCP)
+    typical = {V: 20.0, BETA: 0.5, OMEGA: 1.0, OMEGA_R: 70.0, OMEGA_F: 70.0, F_R: 0.5, F_F: 0.5, S_R: 0.5, S_F: 0.5,
+               N_R: 0.5, N_F: 0.5, SN: 5.0, ALPHA: 1.0}
+    for j, i in enumerate(VEHICLE_STATES):
+        s[j] = typical[i]
+    s[I_STEER], s[I_TORQUE], s[I_TIME] = model.limits.max_steer, 0.3, 10.0
+    return s
+
+
+def _bounds(model: Model) -> tuple[np.ndarray, np.ndarray]:
+    """Simple bounds of the OCP variables (SI): the driver magnitude limits, plus generous physical boxes."""
+    lo, hi = np.full(N_OCP, -np.inf), np.full(N_OCP, np.inf)
+    box = {V: (1.0, 80.0), BETA: (-1.4, 1.4), OMEGA: (-5.0, 5.0), OMEGA_R: (0.0, 600.0), OMEGA_F: (0.0, 600.0),
+           N_R: (0.0, 2.0), N_F: (0.0, 2.0), ALPHA: (-1.4, 1.4)}
+    for j, i in enumerate(VEHICLE_STATES):
+        if i in box:
+            lo[j], hi[j] = box[i]
+    lim = model.limits
+    lo[I_STEER], hi[I_STEER] = -lim.max_steer, lim.max_steer  # (30)
+    lo[I_TORQUE], hi[I_TORQUE] = lim.min_torque, lim.max_torque
+    lo[I_TIME] = 0.0
+    return lo, hi
+
+
+# ------------------------------------------------------------------------------------------------------- guess
+def friction_guess(model: Model, road: Road, ss: np.ndarray) -> np.ndarray:
+    """A cold initial guess (OCP_NAMES order) along the centre line: corner speed sqrt(0.7 D g / K), braking at
+    0.5 D g before each corner and accelerating at 0.3 D g after, steady-state cornering forces."""
+    veh, grip = model.vehicle, model.tyre.D * model.vehicle.g
+    ss = np.asarray(ss, dtype=float)
+    speed = np.full_like(ss, START_SPEED)
+    start = 0.0
+    for length, k in road.segments:
+        if k != 0:
+            v_corner = math.sqrt(0.7 * grip / abs(k))
+            before = np.sqrt(v_corner**2 + 2 * 0.5 * grip * np.maximum(start - ss, 0.0))
+            after = np.sqrt(v_corner**2 + 2 * 0.3 * grip * np.maximum(ss - start - length, 0.0))
+            speed = np.minimum(speed, np.where(ss < start, before, np.where(ss > start + length, after, v_corner)))
+        start += length
+    seg_start = 0.0
+    for i, (length, _) in enumerate(road.segments):  # exit straights accelerate from the corner speed
+        if i and road.segments[i - 1][1] != 0:
+            mask = ss > seg_start
+            v_exit = math.sqrt(0.7 * grip / abs(road.segments[i - 1][1]))
+            speed[mask] = np.sqrt(v_exit**2 + 2 * 0.3 * grip * (ss[mask] - seg_start))
+        seg_start += length
+    curv = road.curvature(ss, NUMPY)
+    lateral = speed**2 * curv / veh.g
+    guess = np.zeros((ss.size, N_OCP))
+    x14 = np.zeros((ss.size, N_STATES))
+    x14[:, V], x14[:, OMEGA] = speed, speed * curv
+    x14[:, OMEGA_R] = x14[:, OMEGA_F] = speed / veh.wheel_radius
+    x14[:, F_R] = lateral * veh.cg_to_front / veh.wheelbase
+    x14[:, F_F] = lateral * veh.cg_to_rear / veh.wheelbase
+    x14[:, N_R], x14[:, N_F] = veh.static_load_rear, veh.static_load_front
+    guess[:, : N_OCP - 3] = x14[:, VEHICLE_STATES]
+    guess[:, I_STEER] = np.clip(veh.wheelbase * curv, -model.limits.max_steer, model.limits.max_steer)
+    guess[:, I_TIME] = np.concatenate([[0.0], np.cumsum(np.diff(ss) * 2.0 / (speed[1:] + speed[:-1]))])
+    return guess
+
+
+# ------------------------------------------------------------------------------------------------------- solve
+def solve(
+    tyre: TyreLike,
+    layout: LayoutLike,
+    *,
+    road: Road | None = None,
+    vehicle: Vehicle | None = None,
+    limits: DriverLimits | None = None,
+    mesh: int | float = 1.0,
+    degree: int = 3,
+    transcription: str = "radau",
+    torque_switch_width: float = 1e-3,
+    warm_start: OCPResult | None = None,
+    ipopt_options: dict[str, Any] | None = None,
+    verbose: bool = False,
+) -> OCPResult:
+    """Minimum-time solution of one cell.
+
+    Args:
+        tyre, layout, vehicle, limits: the cell (see :func:`uturn_env.params.make_model`).
+        road: the road (the U-turn by default).
+        mesh: number of intervals (int) or largest interval length [m] (float); nodes always on the curvature jumps.
+        degree: collocation polynomial degree (1-9); ``transcription``: "radau" or "legendre" points.
+        torque_switch_width: [m] width of the smooth drive/brake switch of the torque split (eq. 28, see
+            :func:`uturn_env.dynamics.rear_share`); the blend only differs from the exact switch for |gamma_t| of a
+            few widths, i.e. a few 1e-3 M g r of torque while the torque changes sign.
+        warm_start: a previous result, interpolated on ss as the initial guess (any mesh, any cell).
+        ipopt_options: IPOPT options overriding the defaults (names without the "ipopt." prefix).
+        verbose: print IPOPT's iterations.
+    """
+    import casadi as ca
+
+    model = make_model(tyre, layout, vehicle, limits)
+    if isinstance(torque_switch_width, bool) or not isinstance(torque_switch_width, (int, float)) or not (
+            math.isfinite(torque_switch_width) and torque_switch_width >= 0):
+        raise ValueError(f"torque_switch_width must be a finite number >= 0 m, got {torque_switch_width!r}")
+    model = replace(model, guards=replace(model.guards, torque_switch_width=float(torque_switch_width)))
+    road = road if road is not None else U_TURN
+    if not isinstance(road, Road):
+        raise ValueError(f"road must be a uturn_env.Road, got {road!r}")
+    if isinstance(degree, bool) or not isinstance(degree, int) or not 1 <= degree <= 9:
+        raise ValueError(f"degree must be an int in 1..9, got {degree!r}")
+    if transcription not in TRANSCRIPTIONS:
+        raise ValueError(f"unknown transcription {transcription!r}: allowed are {', '.join(TRANSCRIPTIONS)}")
+    if warm_start is not None and not isinstance(warm_start, OCPResult):
+        raise ValueError(f"warm_start must be an OCPResult or None, got {type(warm_start).__name__}")
+    if ipopt_options is not None and not isinstance(ipopt_options, dict):
+        raise ValueError(f"ipopt_options must be a dict, got {ipopt_options!r}")
+    started = _time.perf_counter()
+    veh, lim = model.vehicle, model.limits
+    edges = make_mesh(road, mesh)
+    n_int = len(edges) - 1
+    widths = np.diff(edges)
+    curvatures = road.curvature(0.5 * (edges[:-1] + edges[1:]), NUMPY)
+    tau, c_mat, d_vec = collocation_coefficients(degree, transcription)
+    scale = _scales(model)
+    rate_scale = np.array([lim.max_steer_rate, lim.max_torque_rate])
+    ops = CasadiOps()
+
+    # ---- variables: scaled states at each interval's start and collocation points, scaled rates per interval
+    xs = ca.SX.sym("x", N_OCP)
+    us = ca.SX.sym("u", 2)
+    ks = ca.SX.sym("K")
+    x_si, u_si = xs * scale, us * rate_scale
+
+    # ---- objective and dynamics: dx/dss = (dx/dt) / (dss/dt), from the one implementation of the equations
+    x14 = [0.0] * N_STATES
+    for j, i in enumerate(VEHICLE_STATES):
+        x14[i] = x_si[j]
+    dxdt = derivatives(x14, (x_si[I_STEER], x_si[I_TORQUE]), model, ks, ops)
+    ss_rate = dxdt[SS]  # [m/s] dss/dt
+    dxdss = ca.vertcat(*[dxdt[i] for i in VEHICLE_STATES], u_si[0], u_si[1], 1.0) / ss_rate
+    rhs = ca.Function("rhs", [xs, us, ks], [dxdss / scale])
+
+    # ---- path constraints: power (33), rear and front axle on the road (34, 35), moving forward along the road
+    spin = driven_spin(x_si[I_TORQUE], x14[OMEGA_R], x14[OMEGA_F], model, ops)
+    power = x_si[I_TORQUE] * spin * veh.weight / veh.max_power
+    sin_a = ca.sin(x14[ALPHA])
+    rear, front = x14[SN] - veh.cg_to_rear * sin_a, x14[SN] + veh.cg_to_front * sin_a
+    path = ca.Function("path", [xs, ks], [ca.vertcat(power, rear, front, ss_rate)])
+    path_lo = [-np.inf, -road.right_width, -road.right_width, 0.5]
+    path_hi = [1.0, road.left_width, road.left_width, np.inf]
+
+    w, w_lo, w_hi, w_ss = [], [], [], []  # decision variables, bounds, the ss of each state block
+    g, g_lo, g_hi = [], [], []
+    x_lo, x_hi = _bounds(model)
+    x_lo, x_hi = x_lo / scale, x_hi / scale
+    u_blocks: list[Any] = []
+    duplicates: set[int] = set()
+
+    def new_state(name: str, ss_point: float, lo: np.ndarray = x_lo, hi: np.ndarray = x_hi) -> Any:
+        var = ca.SX.sym(name, N_OCP)
+        w.append(var)
+        w_lo.append(lo)
+        w_hi.append(hi)
+        w_ss.append(ss_point)
+        return var
+
+    # ---- boundary conditions at the start (Table 3): trim at 55 km/h, delta = gamma_t = 0, t = 0
+    start = np.zeros(N_OCP)
+    start[: N_OCP - 3] = np.asarray(trim_state(START_SPEED, model))[list(VEHICLE_STATES)]
+    start_scaled = start / scale
+    x_k = new_state("x0", 0.0, start_scaled, start_scaled)
+    for k in range(n_int):
+        u_k = ca.SX.sym(f"u{k}", 2)
+        w.append(u_k)
+        w_lo.append(-np.ones(2))  # (31, 32) rate limits
+        w_hi.append(np.ones(2))
+        w_ss.append(np.nan)
+        u_blocks.append(len(w) - 1)
+        g.append(path(x_k, curvatures[k]))
+        g_lo.append(path_lo)
+        g_hi.append(path_hi)
+        points = [x_k] + [new_state(f"x{k}_{r}", edges[k] + tau[r] * widths[k]) for r in range(1, degree + 1)]
+        if tau[-1] == 1.0:  # Radau: the last collocation point is the next mesh node again
+            duplicates.add(len(w) - 1)
+        for r in range(1, degree + 1):
+            slope = sum(c_mat[q, r] * points[q] for q in range(degree + 1))
+            g.append(slope - widths[k] * rhs(points[r], u_k, curvatures[k]))
+            g_lo.append(np.zeros(N_OCP))
+            g_hi.append(np.zeros(N_OCP))
+            g.append(path(points[r], curvatures[k]))
+            g_lo.append(path_lo)
+            g_hi.append(path_hi)
+        x_end = sum(d_vec[q] * points[q] for q in range(degree + 1))
+        last = k == n_int - 1
+        if last:  # ---- boundary conditions at the finish (Table 3): beta = Omega = alpha = 0
+            fin_lo, fin_hi = x_lo.copy(), x_hi.copy()
+            for i in (BETA, OMEGA, ALPHA):
+                fin_lo[VEHICLE_STATES.index(i)] = fin_hi[VEHICLE_STATES.index(i)] = 0.0
+            x_k = new_state("xN", edges[-1], fin_lo, fin_hi)
+        else:
+            x_k = new_state(f"x{k + 1}", edges[k + 1])
+        g.append(x_k - x_end)
+        g_lo.append(np.zeros(N_OCP))
+        g_hi.append(np.zeros(N_OCP))
+    g.append(path(x_k, curvatures[-1]))
+    g_lo.append(path_lo)
+    g_hi.append(path_hi)
+
+    # ---- initial guess
+    state_blocks = [i for i, s in enumerate(w_ss) if not np.isnan(s)]
+    ss_points = np.array([w_ss[i] for i in state_blocks])
+    guess_si = warm_start.at_ss(ss_points) if warm_start is not None else friction_guess(model, road, ss_points)
+    w0 = [None] * len(w)
+    for i, row in zip(state_blocks, guess_si):
+        w0[i] = row / scale
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    if warm_start is not None:
+        t_mid = np.interp(mids, warm_start.ss, warm_start.t)
+        rates = warm_start.at_time(t_mid)
+        u_guess = np.stack([rates["steer_rate"], rates["torque_rate"]], axis=1) / rate_scale
+    else:
+        u_guess = np.zeros((n_int, 2))
+    for k, i in enumerate(u_blocks):
+        w0[i] = np.clip(u_guess[k], -1.0, 1.0)
+    w0[0] = start_scaled
+    w0[-1] = np.clip(w0[-1], w_lo[-1], w_hi[-1])
+
+    # ---- solve
+    w_all = ca.vertcat(*w)
+    objective = w[-1][I_TIME]  # t at ss = L, scaled (29)
+    nlp = {"x": w_all, "f": objective, "g": ca.vertcat(*g)}
+    options = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_iter": 15, "max_iter": 1000,
+               "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
+    if warm_start is not None:
+        options["mu_init"] = 1e-3
+    options.update(ipopt_options or {})
+    solver = ca.nlpsol("uturn_ocp", "ipopt", nlp, {"expand": True, "print_time": verbose,
+                                                   "ipopt": options})
+    solution = solver(x0=np.concatenate(w0), lbx=np.concatenate(w_lo), ubx=np.concatenate(w_hi),
+                      lbg=np.concatenate(g_lo), ubg=np.concatenate(g_hi))
+    stats = solver.stats()
+    wall = _time.perf_counter() - started
+
+    # ---- results: unscale, drop the duplicate Radau end points (equal to the next node), sort by ss
+    w_opt = np.asarray(solution["x"]).ravel()
+    offsets = np.cumsum([0] + [int(v.numel()) for v in w])
+    blocks = [w_opt[offsets[i]:offsets[i + 1]] for i in range(len(w))]
+    keep = [i for i in state_blocks if i not in duplicates]
+    values = np.array([blocks[i] * scale for i in keep])
+    ss_keep = np.array([w_ss[i] for i in keep])
+    order = np.argsort(ss_keep, kind="stable")
+    values, ss_keep = values[order], ss_keep[order]
+    states = np.zeros((len(ss_keep), N_STATES))
+    for j, i in enumerate(VEHICLE_STATES):
+        states[:, i] = values[:, j]
+    states[:, SS] = ss_keep
+    u_opt = np.array([blocks[i] for i in u_blocks]) * rate_scale
+    status = str(stats.get("return_status", "unknown"))
+    return OCPResult(
+        tyre=_tyre_key(model.tyre), layout=model.layout.name, manoeuvre_time=float(values[-1, I_TIME]),
+        exit_speed=float(values[-1, VEHICLE_STATES.index(V)]), status=status, success=status in SUCCESS_STATUSES,
+        iterations=int(stats.get("iter_count", -1)), wall_time=wall, ss=ss_keep, t=values[:, I_TIME],
+        states=states, steer=values[:, I_STEER], torque=values[:, I_TORQUE], mesh=edges,
+        steer_rate=u_opt[:, 0], torque_rate=u_opt[:, 1], limits=lim, degree=degree, transcription=transcription,
+    )
+
+
+def _tyre_key(tyre: Tyre) -> int | str:
+    for key, preset in TYRES.items():
+        if preset == tyre:
+            return key
+    return tyre.name
+
+
+def layout_name(layout: Layout | str) -> str:
+    return layout.name if isinstance(layout, Layout) else str(layout)
+
+
+# ------------------------------------------------------------------------------------------------------- replay
+@dataclass
+class ReplayDriver:
+    """Open-loop replay of an OCP solution in the env: ``action = ReplayDriver(result)(obs)``.
+
+    At each control step it commands the rates that bring the env's delta and gamma_t (read from the observation)
+    to the OCP's values one control period later, clipped to [-1, 1]. It counts its own steps; call ``reset()`` at
+    the start of every episode.
+    """
+
+    result: OCPResult
+    control_period: float = 0.05  # [s] the env's control period
+    limits: DriverLimits | None = None  # the env's driver limits (the result's by default)
+    step_count: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.result, OCPResult):
+            raise ValueError(f"result must be an OCPResult, got {type(self.result).__name__}")
+        if self.limits is None:
+            self.limits = self.result.limits
+
+    def reset(self) -> None:
+        self.step_count = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        lim = self.limits
+        assert lim is not None
+        steer = float(obs[16]) * lim.max_steer  # observation rows 16, 17: delta / delta_max, gamma_t / gamma_max
+        torque = float(obs[17]) * lim.max_torque
+        dt = self.control_period
+        self.step_count += 1
+        target = self.result.at_time(self.step_count * dt)
+        action = [(float(target["steer"]) - steer) / (lim.max_steer_rate * dt),
+                  (float(target["torque"]) - torque) / (lim.max_torque_rate * dt)]
+        return np.clip(np.array(action, dtype=np.float32), -1.0, 1.0)
+
+
+__all__ = ["OCPResult", "ReplayDriver", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "collocation_coefficients",
+           "friction_guess", "load", "load_optimum", "make_mesh", "optimum_path", "solve"]
