@@ -1,0 +1,68 @@
+"""The SAC "optimal drivers": configuration (``sac.toml``), training (:mod:`agents.training`) and loading.
+
+>>> import agents                                             # doctest: +SKIP
+>>> driver = agents.load(tyre=4, layout="awd")                # doctest: +SKIP
+>>> action = driver(obs)                                      # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+class SACDriver:
+    """A trained SAC actor as a deterministic driver ``obs -> action`` (numpy in, numpy out)."""
+
+    def __init__(self, folder: str | Path) -> None:
+        import torch
+        from stable_baselines3 import SAC
+
+        from uturn_env import UTurnEnv
+
+        from .config import load_config
+
+        folder = Path(folder)
+        weights = folder / "policy.pt"
+        if not weights.exists():
+            raise FileNotFoundError(f"no trained driver in {folder} (expected policy.pt and config.json)")
+        self.config = load_config(folder / "config.json")
+        self.meta: dict[str, Any] = {}
+        for name in ("result.json", "meta.json"):
+            if (folder / name).exists():
+                self.meta.update(json.loads((folder / name).read_text()))
+        env = UTurnEnv(**self.config.env_kwargs())
+        model = SAC("MlpPolicy", env, policy_kwargs={"net_arch": list(self.config.net_arch)}, device="cpu",
+                    buffer_size=1, learning_starts=0)
+        try:
+            state = torch.load(weights, map_location="cpu", weights_only=True)
+            model.policy.actor.load_state_dict(state)
+        except Exception as err:  # noqa: BLE001 - any unpickling/shape problem is a corrupt model file
+            raise ValueError(f"{weights} is not a valid policy file for this config: {err}") from err
+        model.policy.set_training_mode(False)
+        self.policy = model.policy
+        self.folder = folder
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        action, _ = self.policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        return action
+
+
+def model_folder(tyre: int, layout: str) -> Path:
+    from uturn_env.params import get_layout, get_tyre
+
+    get_tyre(tyre)
+    return MODELS / f"tyre{int(tyre)}_{get_layout(layout).name}"
+
+
+def load(tyre: int, layout: str) -> SACDriver:
+    """The shipped SAC driver of a cell (``models/tyre<T>_<layout>/``)."""
+    folder = model_folder(tyre, layout)
+    if not folder.exists():
+        raise FileNotFoundError(f"no shipped SAC driver for tyre {tyre}, layout {layout!r} (looked in {folder})")
+    return SACDriver(folder)

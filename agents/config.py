@@ -1,0 +1,109 @@
+"""The SAC configuration: ``agents/sac.toml`` resolved for one cell, plus command-line overrides."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from uturn_env.params import get_layout, get_tyre
+
+HYPERPARAMS = Path(__file__).with_name("sac.toml")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved as ``config.json`` in the run folder."""
+
+    tyre: int = 4
+    layout: str = "awd"
+    seed: int = 0
+    timesteps: int = 60000
+    n_envs: int = 1
+    learning_rate: float = 7e-4
+    buffer_size: int = 300000
+    batch_size: int = 256
+    gamma: float = 0.99
+    tau: float = 0.01
+    learning_starts: int = 2000
+    train_freq: int = 1
+    gradient_steps: int = 1
+    net_arch: list[int] = field(default_factory=lambda: [128, 128])
+    ent_coef: str | float = "auto_0.1"
+    target_entropy: float = -2.0
+    control_period: float = 0.05
+    progress_weight: float = 1.0
+    reference_speed: float = 20.0
+    crash_penalty: float = 10.0
+    random_starts: bool = True
+    eval_freq: int = 5000
+    eval_starts: int = 5
+    checkpoint_freq: int = 10000
+    threads: int = 1
+    device: str = "cpu"
+
+    @property
+    def cell(self) -> str:
+        return f"{self.tyre}-{self.layout}"
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"tyre": self.tyre, "layout": self.layout, "control_period": self.control_period,
+                "progress_weight": self.progress_weight, "reference_speed": self.reference_speed,
+                "crash_penalty": self.crash_penalty}
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=2)
+
+
+def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
+            path: Path = HYPERPARAMS) -> TrainConfig:
+    """[default] of the hyperparameter file, then the cell's block, then ``overrides`` (None values skipped)."""
+    get_tyre(tyre)
+    layout = get_layout(layout).name
+    try:
+        table = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ValueError(f"cannot read the hyperparameter file {path}: {err}") from err
+    merged: dict[str, Any] = dict(table.get("default", {}))
+    merged.update(table.get("cell", {}).get(f"{tyre}-{layout}", {}))
+    merged.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    merged.update(tyre=int(tyre), layout=layout)
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(merged) - known)
+    if unknown:
+        raise ValueError(f"unknown hyperparameter(s) {unknown} in {path} or the command line; known: {sorted(known)}")
+    config = TrainConfig(**merged)
+    for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads"):
+        if int(getattr(config, name)) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
+    return config
+
+
+def load_config(path: Path) -> TrainConfig:
+    try:
+        data = json.loads(Path(path).read_text())
+        return TrainConfig(**data)
+    except (OSError, json.JSONDecodeError, TypeError) as err:
+        raise ValueError(f"{path} is not a valid training config: {err}") from err
+
+
+def write_atomic(path: Path, text: str | bytes) -> None:
+    """Write a file so that readers never see it half-written (temp file + rename in the same folder)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(text.encode() if isinstance(text, str) else text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

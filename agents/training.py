@@ -1,0 +1,189 @@
+"""SAC training on the batched U-turn env: model construction, evaluation and checkpoint callbacks, resume."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecMonitor
+
+from uturn_env import RANDOM_START, UTurnEnv
+from uturn_env.evaluation import rollout
+from uturn_env.vector import make_sb3_vec_env
+
+from .config import TrainConfig, load_config, write_atomic
+
+CHECKPOINTS = "checkpoints"
+
+
+def optimum_time(tyre: int, layout: str) -> float | None:
+    """The cell's OCP minimum time [s] from the shipped optima, or None where there is none."""
+    try:
+        from uturn_env.ocp import load_optimum
+
+        return float(load_optimum(tyre, layout).manoeuvre_time)
+    except Exception:  # noqa: BLE001 - no optimum shipped: gaps are reported as NaN
+        return None
+
+
+class PolicyDriver:
+    """A deterministic SB3 policy as a driver ``obs -> action``."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        action, _ = self.policy.predict(obs, deterministic=True)
+        return action
+
+
+def evaluate(driver: Any, config: TrainConfig, starts: int) -> dict[str, float]:
+    """Nominal start plus ``starts`` seeded randomised starts; time and gap are those of the nominal run."""
+    env = UTurnEnv(**config.env_kwargs())
+    nominal = rollout(env, driver, seed=0)
+    randomised = [rollout(env, driver, seed=1000 + i, options=RANDOM_START) for i in range(starts)]
+    finished = [nominal.finished] + [e.finished for e in randomised]
+    best = optimum_time(config.tyre, config.layout)
+    time_ = nominal.time if nominal.finished else math.nan
+    return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
+            "finish_rate": float(np.mean(finished)), "exit_speed_kmh": nominal.exit_speed * 3.6,
+            "max_drift_deg": math.degrees(nominal.max_drift), "termination": nominal.termination}
+
+
+def score(result: dict[str, Any]) -> float:
+    """Higher is better: finishing everything first, then a short nominal time."""
+    time_ = result["time"] if math.isfinite(result["time"]) else 100.0
+    return result["finish_rate"] * 100.0 - time_
+
+
+class EvalCheckpointCallback(BaseCallback):
+    """Every ``eval_freq`` steps: deterministic evaluation (printed, logged to TensorBoard and eval.csv, best model
+    kept); every ``checkpoint_freq`` steps: model + replay buffer + counters, so a killed run resumes."""
+
+    def __init__(self, config: TrainConfig, run_dir: Path, best_score: float = -math.inf) -> None:
+        super().__init__()
+        self.config, self.run_dir = config, run_dir
+        self.best_score = best_score
+        self._last_eval = self._last_ckpt = 0
+        self._start = time.time()
+
+    def _on_training_start(self) -> None:
+        self._last_eval = self._last_ckpt = self.num_timesteps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last_eval >= self.config.eval_freq:
+            self._last_eval = self.num_timesteps
+            self.run_evaluation()
+        if self.num_timesteps - self._last_ckpt >= self.config.checkpoint_freq:
+            self._last_ckpt = self.num_timesteps
+            save_checkpoint(self.model, self.run_dir, self.best_score)
+        return True
+
+    def run_evaluation(self) -> dict[str, Any]:
+        result = evaluate(PolicyDriver(self.model.policy), self.config, self.config.eval_starts)
+        result["timesteps"] = self.num_timesteps
+        result["wall_s"] = round(time.time() - self._start, 1)
+        for key in ("time", "gap_percent", "finish_rate", "exit_speed_kmh", "max_drift_deg"):
+            self.logger.record(f"eval/{key}", result[key])
+        append_history(self.run_dir / "eval.csv", result)
+        improved = score(result) > self.best_score
+        if improved:
+            self.best_score = score(result)
+            save_policy(self.model, self.run_dir / "best", self.config, result)
+        print(f"[eval {self.num_timesteps:>7d} steps] time {result['time']:.3f} s  gap {result['gap_percent']:+.2f} %  "
+              f"finish {100 * result['finish_rate']:.0f} %  ({result['termination']}){'  *best*' if improved else ''}",
+              flush=True)
+        return result
+
+
+def append_history(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def save_policy(model: SAC, folder: Path, config: TrainConfig, result: dict[str, Any] | None = None) -> None:
+    """What inference needs: the policy weights (``policy.pt``) and ``config.json`` (+ ``result.json``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(model.policy.actor.state_dict(), buffer)
+    write_atomic(folder / "policy.pt", buffer.getvalue())
+    write_atomic(folder / "config.json", config.to_json())
+    if result is not None:
+        write_atomic(folder / "result.json", json.dumps(result, indent=2, default=float))
+
+
+def save_checkpoint(model: SAC, run_dir: Path, best_score: float) -> None:
+    folder = run_dir / CHECKPOINTS
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save(folder / "model.tmp.zip")
+    model.save_replay_buffer(folder / "replay_buffer.tmp.pkl")
+    (folder / "model.tmp.zip").replace(folder / "model.zip")
+    (folder / "replay_buffer.tmp.pkl").replace(folder / "replay_buffer.pkl")
+    write_atomic(folder / "state.json", json.dumps({"timesteps": model.num_timesteps, "best_score": best_score}))
+
+
+def make_env(config: TrainConfig) -> VecMonitor:
+    vec = make_sb3_vec_env(num_envs=config.n_envs, seed=config.seed, **config.env_kwargs())
+    if config.random_starts:
+        vec.set_options(RANDOM_START)
+    return VecMonitor(vec)
+
+
+def build_model(config: TrainConfig, env: Any, tensorboard: Path | None) -> SAC:
+    return SAC(
+        "MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
+        batch_size=config.batch_size, gamma=config.gamma, tau=config.tau, learning_starts=config.learning_starts,
+        train_freq=config.train_freq, gradient_steps=config.gradient_steps, ent_coef=config.ent_coef,
+        target_entropy=config.target_entropy, policy_kwargs={"net_arch": list(config.net_arch)},
+        tensorboard_log=str(tensorboard) if tensorboard else None, seed=config.seed, device=config.device,
+        verbose=0,
+    )
+
+
+def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar: bool = True) -> SAC:
+    """Train (or resume) one run in ``run_dir``; returns the model. The final policy is ``run_dir/final``, the best
+    evaluated one ``run_dir/best``."""
+    torch.set_num_threads(config.threads)
+    run_dir = Path(run_dir)
+    ckpt = run_dir / CHECKPOINTS
+    env = make_env(config)
+    best_score = -math.inf
+    if resume:
+        if not (ckpt / "model.zip").exists():
+            raise FileNotFoundError(f"--resume: no checkpoint in {ckpt}; start without --resume")
+        saved = load_config(run_dir / "config.json")
+        if (saved.tyre, saved.layout) != (config.tyre, config.layout):
+            raise ValueError(f"--resume: {run_dir} holds cell {saved.cell}, not {config.cell}")
+        config = saved if config.timesteps == saved.timesteps else type(saved)(**{**saved.__dict__,
+                                                                                  "timesteps": config.timesteps})
+        model = SAC.load(ckpt / "model.zip", env=env, device=config.device)
+        model.load_replay_buffer(ckpt / "replay_buffer.pkl")
+        best_score = json.loads((ckpt / "state.json").read_text())["best_score"]
+        print(f"resuming {run_dir} at {model.num_timesteps} steps (buffer {model.replay_buffer.size()})")
+    else:
+        if ckpt.exists():
+            raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or another --out")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        model = build_model(config, env, run_dir / "tb")
+    write_atomic(run_dir / "config.json", config.to_json())
+    callback = EvalCheckpointCallback(config, run_dir, best_score)
+    remaining = config.timesteps - model.num_timesteps
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=CallbackList([callback]), reset_num_timesteps=not resume,
+                    progress_bar=progress_bar, tb_log_name="sac")
+    save_checkpoint(model, run_dir, callback.best_score)
+    save_policy(model, run_dir / "final", config, callback.run_evaluation())
+    return model
