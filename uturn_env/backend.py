@@ -42,6 +42,11 @@ class NumpyOps:
         """1 where x >= 0, else 0."""
         return np.where(np.asarray(x) >= 0, 1.0, 0.0)
 
+    @staticmethod
+    def any_of(*conditions: Any) -> Any:
+        """Elementwise logical or."""
+        return np.logical_or.reduce(conditions)
+
 
 class CasadiOps:
     """CasADi backend: builds symbolic expressions (SX or MX)."""
@@ -62,6 +67,13 @@ class CasadiOps:
     @staticmethod
     def heaviside(x: Any) -> Any:
         return ca.if_else(x >= 0, 1.0, 0.0)
+
+    @staticmethod
+    def any_of(*conditions: Any) -> Any:
+        out = conditions[0]
+        for c in conditions[1:]:
+            out = ca.logic_or(out, c)
+        return out
 
 
 NUMPY = NumpyOps()
@@ -92,6 +104,10 @@ class MathOps:
     @staticmethod
     def heaviside(x: Any) -> Any:
         return 1.0 if x >= 0 else 0.0
+
+    @staticmethod
+    def any_of(*conditions: Any) -> Any:
+        return any(conditions)
 
 
 MATH = MathOps()

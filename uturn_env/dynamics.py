@@ -29,6 +29,9 @@ STATE_NAMES = ("V", "beta", "Omega", "omegaR", "omegaF", "fR", "fF", "sR", "sF",
 STATE_UNITS = ("m/s", "rad", "rad/s", "rad/s", "rad/s", "-", "-", "-", "-", "-", "-", "m", "m", "rad")
 (V, BETA, OMEGA, OMEGA_R, OMEGA_F, F_R, F_F, S_R, S_F, N_R, N_F, SS, SN, ALPHA) = range(14)
 N_STATES = 14
+#: The simulated state z appends the driver state to the 14: steer delta [rad] and total torque gamma_t [m].
+STEER, TORQUE = N_STATES, N_STATES + 1
+N_SIM = N_STATES + 2
 
 MIN_ROAD_FACTOR = 0.05  # [-] floor of 1 - sn K (guard, far off the road only)
 

@@ -10,7 +10,6 @@ import numpy as np
 from gymnasium import spaces
 
 from . import episode
-from .backend import MATH
 from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SN, SS, V, trim_state
 from .params import DRIVER_LIMITS, DriverLimits, LayoutLike, Model, TyreLike, Vehicle, make_model
 from .road import U_TURN, Road
@@ -182,10 +181,11 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         low, high = episode.observation_bounds(self.model, self.road)
         self.observation_space = spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
-        self._obs_low, self._obs_high = self.observation_space.low, self.observation_space.high
         self._z = np.zeros((1, N_SIM))
-        self._rates = np.zeros((1, 2))
         self._next = np.zeros((1, N_SIM))
+        self._action = np.zeros((1, 2))
+        self._obs = np.zeros((1, episode.OBSERVATION_SIZE))
+        self._code, self._frac = np.zeros(1), np.zeros(1)
         self.time = 0.0
         self.path: list[tuple[float, float]] = []
         self._renderer: Any = None
@@ -215,39 +215,25 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._observation(), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
-        a0, a1 = check_action(action)
-        dt = self.control_period
-        before = self._z[0].tolist()
-        steer_rate, torque_rate = episode.driver_rates(before[STEER], before[TORQUE], a0, a1, self.model.limits,
-                                                       dt, MATH)
-        self._rates[0, 0], self._rates[0, 1] = steer_rate, torque_rate
-        self.integrator.step(self._z, self._rates, self._next)
+        self._action[0] = check_action(action)
+        before_ss = self._z[0, SS]
+        self.integrator.control(self._z, self._action, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
-        z = self._z[0].tolist()
-        if z[TORQUE] > 0:  # the engine cannot deliver more than its power (eq. 33): no wind-up of gamma_t
-            z[TORQUE] = min(z[TORQUE], episode.power_cap(z, self.model, MATH))
-            self._z[0, TORQUE] = z[TORQUE]
-
-        finite = all(map(math.isfinite, z))
-        code = episode.termination(z, self.model, self.road, MATH) if finite else episode.DIVERGED
+        code, frac = int(self._code[0]), float(self._frac[0])
+        dt = self.control_period
+        elapsed = frac * dt
         info_extra: dict[str, Any] = {}
-        elapsed = dt
         if code == episode.FINISHED:
-            frac = episode.finish_fraction(before[SS], z[SS], self.road.length, MATH)
-            elapsed = frac * dt
-            exit_values = [b + frac * (a - b) for a, b in zip(z, before)]
-            info_extra = {"manoeuvre_time": self.time + elapsed, "exit_speed": exit_values[V],
-                          "exit_drift": exit_values[BETA], "exit_yaw_rate": exit_values[OMEGA],
-                          "exit_heading": exit_values[ALPHA]}
+            exit_values = self._next[0] + frac * (self._z[0] - self._next[0])
+            info_extra = {"manoeuvre_time": self.time + elapsed, "exit_speed": float(exit_values[V]),
+                          "exit_drift": float(exit_values[BETA]), "exit_yaw_rate": float(exit_values[OMEGA]),
+                          "exit_heading": float(exit_values[ALPHA])}
         self.time += elapsed
         length = self.road.length
-        progress = (min(z[SS], length) - min(before[SS], length)) if finite else 0.0
         reward_time = -elapsed
-        reward_progress = self.progress_weight * progress / self.reference_speed
-        crashed = code not in (episode.RUNNING, episode.FINISHED)
-        reward_penalty = -self.crash_penalty if crashed else 0.0
-        if not finite:  # keep the last finite state so observations stay finite
-            self._z[0] = before
+        reward_progress = self.progress_weight * (min(self._z[0, SS], length) - min(before_ss, length)) / \
+            self.reference_speed
+        reward_penalty = -self.crash_penalty if code > episode.FINISHED else 0.0
         reward = reward_time + reward_progress + reward_penalty
 
         if self.render_mode is not None:
@@ -257,7 +243,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         info = self._info()
         info.update(reward_time=reward_time, reward_progress=reward_progress, reward_penalty=reward_penalty,
                     termination=episode.TERMINATION_NAMES[code], **info_extra)
-        return self._observation(), reward, code != episode.RUNNING, False, info
+        return self._obs[0].astype(np.float32), reward, code != episode.RUNNING, False, info
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
@@ -276,8 +262,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
     # ------------------------------------------------------------------ helpers
     def _observation(self) -> np.ndarray:
-        obs = np.array(episode.observe(self._z[0].tolist(), self.model, self.road, MATH), dtype=np.float32)
-        return np.clip(obs, self._obs_low, self._obs_high, out=obs)
+        return self.integrator.observe(self._z)[0].astype(np.float32)
 
     def _info(self) -> dict[str, Any]:
         z = self._z[0]
@@ -289,7 +274,11 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
 
 def check_action(action: Any) -> tuple[float, float]:
-    """The two action components as floats, clipped to [-1, 1]; a clear error for a bad shape or NaN/inf."""
+    """The two action components as floats; a clear error for a bad shape or NaN/inf (clipping is the step's)."""
+    if type(action) is np.ndarray and action.shape == (2,):  # fast path
+        a0, a1 = action.tolist()
+        if math.isfinite(a0) and math.isfinite(a1):
+            return a0, a1
     try:
         arr = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -299,7 +288,7 @@ def check_action(action: Any) -> tuple[float, float]:
     a0, a1 = float(arr[0]), float(arr[1])
     if not (math.isfinite(a0) and math.isfinite(a1)):
         raise ValueError(f"action must be finite, got {action!r}")
-    return min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)
+    return a0, a1
 
 
 def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator) -> tuple[float, float, float]:

@@ -11,10 +11,9 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from .dynamics import ALPHA, BETA, F_F, F_R, N_F, N_R, OMEGA, OMEGA_F, OMEGA_R, S_F, S_R, SN, SS, V
+from .dynamics import ALPHA, BETA, F_F, F_R, N_F, N_R, OMEGA, OMEGA_F, OMEGA_R, S_F, S_R, SN, SS, STEER, TORQUE, V
 from .params import DriverLimits, Model
 from .road import Road
-from .simulate import STEER, TORQUE
 
 #: Distances ahead [m] at which the observation previews the road curvature.
 PREVIEW_DISTANCES = (0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0)
@@ -112,7 +111,7 @@ def termination(z: Sequence[Any], model: Model, road: Road, ops: Any) -> Any:
     """Termination code after a step: FINISHED beats the failures; RUNNING (0) while the episode goes on."""
     rear_offset, front_offset = axle_offsets(z, model, ops)
     low, high = -road.right_width, road.left_width
-    off_road = (rear_offset < low) | (rear_offset > high) | (front_offset < low) | (front_offset > high)
+    off_road = ops.any_of(rear_offset < low, rear_offset > high, front_offset < low, front_offset > high)
     code = ops.if_else(z[SS] < WRONG_WAY_DISTANCE, WRONG_WAY, RUNNING)
     code = ops.if_else(ops.fabs(z[BETA]) > SPIN_OUT_DRIFT, SPUN_OUT, code)
     code = ops.if_else(z[V] < STALL_SPEED, STALLED, code)
@@ -124,3 +123,23 @@ def finish_fraction(ss_before: Any, ss_after: Any, finish: float, ops: Any) -> A
     """Fraction of the last step at which the car crossed the finish line (linear in ss), in [0, 1]."""
     gained = ops.fmax(ss_after - ss_before, 1e-12)
     return ops.fmin(ops.fmax((finish - ss_before) / gained, 0.0), 1.0)
+
+
+def control_rates(z: Sequence[Any], action: Sequence[Any], model: Model, dt: float, ops: Any) -> list[Any]:
+    """Start of a control step: the driver rates the action commands (see :func:`driver_rates`)."""
+    a0 = ops.fmin(ops.fmax(action[0], -1.0), 1.0)
+    a1 = ops.fmin(ops.fmax(action[1], -1.0), 1.0)
+    return list(driver_rates(z[STEER], z[TORQUE], a0, a1, model.limits, dt, ops))
+
+
+def control_outcome(before: Sequence[Any], after: Sequence[Any], model: Model, road: Road,
+                    ops: Any) -> tuple[list[Any], list[Any], Any, Any]:
+    """End of a control step: (state with gamma_t capped by the engine power (eq. 33, no wind-up), clipped
+    observation, termination code, fraction of the step before the finish line)."""
+    z = list(after)
+    z[TORQUE] = ops.if_else(z[TORQUE] > 0, ops.fmin(z[TORQUE], power_cap(z, model, ops)), z[TORQUE])
+    low, high = observation_bounds(model, road)
+    obs = [ops.fmin(ops.fmax(o, lo), hi) for o, lo, hi in zip(observe(z, model, road, ops), low, high)]
+    code = termination(z, model, road, ops)
+    frac = ops.if_else(code == FINISHED, finish_fraction(before[SS], z[SS], road.length, ops), 1.0)
+    return z, obs, code, frac

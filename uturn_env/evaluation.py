@@ -7,8 +7,9 @@ A *driver* is any callable ``obs -> action``; if it has a ``reset()`` method it 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Union
 
 
 def _check_finite(obj: object, positive: tuple[str, ...] = (), nonneg: tuple[str, ...] = ()) -> None:
@@ -169,8 +168,8 @@ class Model:
     guards: Guards = GUARDS
 
 
-TyreLike = Union[int, Tyre]
-LayoutLike = Union[str, Layout]
+TyreLike = int | Tyre
+LayoutLike = str | Layout
 
 
 def get_tyre(tyre: TyreLike) -> Tyre:

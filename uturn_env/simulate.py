@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
+from . import episode
 from .backend import NUMPY, CasadiOps
-from .dynamics import N_STATES, OMEGA_F, OMEGA_R, SS, derivatives, power_limited_torque
+from .dynamics import N_SIM, N_STATES, OMEGA_F, OMEGA_R, SS, STEER, TORQUE, derivatives, power_limited_torque
 from .params import Model
 from .road import Road
 
-STEER, TORQUE = N_STATES, N_STATES + 1  # indices of the driver state in z
-N_SIM = N_STATES + 2  # length of z
+N_OBS = episode.OBSERVATION_SIZE
 
 
 def augmented_derivatives(z: Sequence[Any], rates: Sequence[Any], model: Model, road: Road, ops: Any) -> list[Any]:
@@ -65,32 +65,95 @@ def rk4_substep(z: Sequence[Any], rates: Sequence[Any], h: float, model: Model, 
 
 # ----------------------------------------------------------------------------------------------------- C backend
 _WRAPPER = r"""
+#include <math.h>
 #include <stdlib.h>
-#ifdef _OPENMP
-#include <omp.h>
-#endif
+#include <string.h>
+#define NZ %(nz)d
+#define NOBS %(nobs)d
+#define DIVERGED %(diverged)d.0
+
+typedef struct { const double** arg; double** res; casadi_int* iw; double* w; } work_t;
+
+static int work_alloc(work_t* wk) {
+  casadi_int a = 0, r = 0, i = 0, w = 0, sa, sr, si, sw;
+  if (uturn_pre_work(&sa, &sr, &si, &sw)) return 1;
+  a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
+  if (uturn_substep_work(&sa, &sr, &si, &sw)) return 1;
+  a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
+  if (uturn_post_work(&sa, &sr, &si, &sw)) return 1;
+  a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
+  wk->arg = (const double**)malloc(sizeof(double*) * (a > 4 ? a : 4));
+  wk->res = (double**)malloc(sizeof(double*) * (r > 4 ? r : 4));
+  wk->iw = (casadi_int*)malloc(sizeof(casadi_int) * (i > 0 ? i : 1));
+  wk->w = (double*)malloc(sizeof(double) * (w > 0 ? w : 1));
+  return 0;
+}
+
+static void work_free(work_t* wk) { free(wk->arg); free(wk->res); free(wk->iw); free(wk->w); }
+
+/* n_sub RK4 substeps of one car at constant rates */
+static int integrate(work_t* wk, int n_sub, const double* z, const double* rates, double* out) {
+  double buf[2][NZ];
+  const double* src = z;
+  int failed = 0;
+  for (int k = 0; k < n_sub; ++k) {
+    double* dst = (k == n_sub - 1) ? out : buf[k & 1];
+    wk->arg[0] = src; wk->arg[1] = rates; wk->res[0] = dst;
+    failed |= uturn_substep(wk->arg, wk->res, wk->iw, wk->w, 0);
+    src = dst;
+  }
+  return failed;
+}
+
+static int outcome(work_t* wk, const double* before, const double* after, double* z, double* obs, double* code,
+                   double* frac) {
+  wk->arg[0] = before; wk->arg[1] = after;
+  wk->res[0] = z; wk->res[1] = obs; wk->res[2] = code; wk->res[3] = frac;
+  return uturn_post(wk->arg, wk->res, wk->iw, wk->w, 0);
+}
+
+/* the integrator alone: z (n, NZ), rates (n, 2) -> out (n, NZ) */
 int uturn_batch(long n, int n_sub, const double* z, const double* rates, double* out) {
-  casadi_int sz_arg, sz_res, sz_iw, sz_w;
-  if (uturn_substep_work(&sz_arg, &sz_res, &sz_iw, &sz_w)) return 1;
   int failed = 0;
 #pragma omp parallel if (n >= 256) reduction(|:failed)
   {
-    const double** arg = (const double**)malloc(sizeof(double*) * (sz_arg > 2 ? sz_arg : 2));
-    double** res = (double**)malloc(sizeof(double*) * (sz_res > 1 ? sz_res : 1));
-    casadi_int* iw = (casadi_int*)malloc(sizeof(casadi_int) * (sz_iw > 0 ? sz_iw : 1));
-    double* w = (double*)malloc(sizeof(double) * (sz_w > 0 ? sz_w : 1));
-    double buf[2][%(nz)d];
+    work_t wk;
+    if (work_alloc(&wk)) { failed = 1; } else {
 #pragma omp for schedule(static)
-    for (long i = 0; i < n; ++i) {
-      const double* src = z + i * %(nz)d;
-      for (int k = 0; k < n_sub; ++k) {
-        double* dst = (k == n_sub - 1) ? out + i * %(nz)d : buf[k & 1];
-        arg[0] = src; arg[1] = rates + 2 * i; res[0] = dst;
-        failed |= uturn_substep(arg, res, iw, w, 0);
-        src = dst;
-      }
+      for (long i = 0; i < n; ++i) failed |= integrate(&wk, n_sub, z + i * NZ, rates + 2 * i, out + i * NZ);
+      work_free(&wk);
     }
-    free(arg); free(res); free(iw); free(w);
+  }
+  return failed;
+}
+
+/* one control step: driver rates, n_sub substeps, power cap, observation, termination code, finish fraction.
+   A car whose state turns non-finite keeps its previous state and gets the code DIVERGED. */
+int uturn_control(long n, int n_sub, const double* z, const double* action, double* zout, double* obs,
+                  double* code, double* frac) {
+  int failed = 0;
+#pragma omp parallel if (n >= 256) reduction(|:failed)
+  {
+    work_t wk;
+    if (work_alloc(&wk)) { failed = 1; } else {
+#pragma omp for schedule(static)
+      for (long i = 0; i < n; ++i) {
+        const double* zi = z + i * NZ;
+        double rates[2], next[NZ];
+        wk.arg[0] = zi; wk.arg[1] = action + 2 * i; wk.res[0] = rates;
+        failed |= uturn_pre(wk.arg, wk.res, wk.iw, wk.w, 0);
+        failed |= integrate(&wk, n_sub, zi, rates, next);
+        int finite = 1;
+        for (int k = 0; k < NZ; ++k) finite &= isfinite(next[k]) ? 1 : 0;
+        if (finite) {
+          failed |= outcome(&wk, zi, next, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
+        } else {
+          failed |= outcome(&wk, zi, zi, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
+          code[i] = DIVERGED; frac[i] = 1.0;
+        }
+      }
+      work_free(&wk);
+    }
   }
   return failed;
 }
@@ -98,7 +161,7 @@ int uturn_batch(long n, int n_sub, const double* z, const double* rates, double*
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, Any] = {}
-_SOURCE_VERSION = "5"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
+_SOURCE_VERSION = "6"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
 
 
 def cache_dir() -> Path:
@@ -106,36 +169,51 @@ def cache_dir() -> Path:
     return Path(os.environ.get("UTURN_ENV_CACHE", Path.home() / ".cache" / "uturn_env"))
 
 
-def _model_key(model: Model, road: Road, h: float) -> str:
-    text = repr((_SOURCE_VERSION, model.tyre, model.layout, model.vehicle, model.guards, road.segments, h))
+def _model_key(model: Model, road: Road, dt: float, h: float) -> str:
+    text = repr((_SOURCE_VERSION, model, road, dt, h))
     # the dynamics source is part of the key, so an edited equation never meets a stale library
-    for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py"):
+    for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py", "episode.py"):
         text += (Path(__file__).parent / module).read_text()
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def _compile(model: Model, road: Road, h: float) -> Path:
+def _symbolic_functions(model: Model, road: Road, dt: float, h: float) -> list[Any]:
+    """The three CasADi functions compiled into the library: driver rates, one RK4 substep, step outcome."""
     import casadi as ca
 
-    key = _model_key(model, road, h)
+    ops = CasadiOps()
+    z, z0 = ca.SX.sym("z", N_SIM), ca.SX.sym("z_before", N_SIM)
+    action, rates = ca.SX.sym("action", 2), ca.SX.sym("rates", 2)
+    zl, z0l = [z[i] for i in range(N_SIM)], [z0[i] for i in range(N_SIM)]
+    opts = {"cse": True}
+    pre = ca.Function("uturn_pre", [z, action],
+                      [ca.vertcat(*episode.control_rates(zl, [action[0], action[1]], model, dt, ops))], opts)
+    sub = ca.Function("uturn_substep", [z, rates],
+                      [ca.vertcat(*rk4_substep(zl, [rates[0], rates[1]], h, model, road, ops))], opts)
+    z_end, obs, code, frac = episode.control_outcome(z0l, zl, model, road, ops)
+    post = ca.Function("uturn_post", [z0, z], [ca.vertcat(*z_end), ca.vertcat(*obs), code, frac], opts)
+    return [pre, sub, post]
+
+
+def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
+    import casadi as ca
+
+    key = _model_key(model, road, dt, h)
     target = cache_dir() / f"uturn_{key}.so"
     if target.exists():
         return target
     compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC)")
-    ops = CasadiOps()
-    z = ca.SX.sym("z", N_SIM)
-    rates = ca.SX.sym("rates", 2)
-    z_next = rk4_substep([z[i] for i in range(N_SIM)], [rates[0], rates[1]], h, model, road, ops)
-    fun = ca.Function("uturn_substep", [z, rates], [ca.vertcat(*z_next)])
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         gen = ca.CodeGenerator("uturn_model.c", {"with_header": False, "casadi_int": "long long int"})
-        gen.add(fun)
+        for fun in _symbolic_functions(model, road, dt, h):
+            gen.add(fun)
         gen.generate(tmp + os.sep)
         source = Path(tmp) / "uturn_model.c"
-        source.write_text(source.read_text() + _WRAPPER % {"nz": N_SIM})
+        wrapper = _WRAPPER % {"nz": N_SIM, "nobs": N_OBS, "diverged": episode.DIVERGED}
+        source.write_text(source.read_text() + wrapper)
         lib = Path(tmp) / "lib.so"
         cmd = [compiler, "-O2", "-fPIC", "-shared", "-fopenmp", "-o", str(lib), str(source), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -148,20 +226,25 @@ def _compile(model: Model, road: Road, h: float) -> Path:
     return target
 
 
-def _load_library(model: Model, road: Road, h: float) -> Any:
+def _load_library(model: Model, road: Road, dt: float, h: float) -> Any:
     with _LOCK:
-        key = _model_key(model, road, h)
+        key = _model_key(model, road, dt, h)
         if key not in _LIBS:
-            lib = ctypes.CDLL(str(_compile(model, road, h)))
-            fn = lib.uturn_batch
-            fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-            _LIBS[key] = fn
+            lib = ctypes.CDLL(str(_compile(model, road, dt, h)))
+            ptr = ctypes.c_void_p
+            lib.uturn_batch.restype = lib.uturn_control.restype = ctypes.c_int
+            lib.uturn_batch.argtypes = [ctypes.c_long, ctypes.c_int, ptr, ptr, ptr]
+            lib.uturn_control.argtypes = [ctypes.c_long, ctypes.c_int, ptr, ptr, ptr, ptr, ptr, ptr]
+            _LIBS[key] = lib
         return _LIBS[key]
 
 
 class Integrator:
-    """Advances N cars by one control period ``dt`` with ``substeps`` RK4 substeps at constant driver rates."""
+    """Advances N cars by one control period ``dt`` with ``substeps`` RK4 substeps at constant driver rates.
+
+    :meth:`step` integrates at given rates; :meth:`control` is a whole control step of the env (driver rates from
+    the actions, integration, power cap, observation, termination code, finish fraction), in one compiled call.
+    """
 
     def __init__(self, model: Model, road: Road, dt: float, substeps: int, backend: str = "auto") -> None:
         if backend not in ("auto", "c", "numpy"):
@@ -170,23 +253,24 @@ class Integrator:
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         self.model, self.road, self.dt, self.substeps = model, road, float(dt), substeps
         self.h = self.dt / substeps
-        self._c_fn = None
+        self._lib: Any = None
         if backend in ("auto", "c"):
             try:
-                self._c_fn = _load_library(model, road, self.h)
+                self._lib = _load_library(model, road, self.dt, self.h)
             except Exception as err:  # noqa: BLE001 - any build problem falls back to numpy under "auto"
                 if backend == "c":
                     raise RuntimeError(f"the C backend is unavailable: {err}") from err
                 warnings.warn(f"uturn_env: C backend unavailable ({err}); using the slower numpy backend",
                               RuntimeWarning, stacklevel=2)
-        self.backend = "c" if self._c_fn is not None else "numpy"
+        self.backend = "c" if self._lib is not None else "numpy"
 
     def step(self, z: np.ndarray, rates: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """z: (N, 16) float64 C-contiguous, rates: (N, 2) [rad/s, m/s]; returns z after dt, shape (N, 16)."""
         if out is None:
             out = np.empty_like(z)
-        if self._c_fn is not None:
-            failed = self._c_fn(z.shape[0], self.substeps, z.ctypes.data, rates.ctypes.data, out.ctypes.data)
+        if self._lib is not None:
+            failed = self._lib.uturn_batch(z.shape[0], self.substeps, z.ctypes.data, rates.ctypes.data,
+                                           out.ctypes.data)
             if failed:  # pragma: no cover - the generated code only fails on a work-size mismatch
                 raise RuntimeError("the compiled model reported an evaluation failure")
             return out
@@ -197,3 +281,35 @@ class Integrator:
                 cols = rk4_substep(cols, r, self.h, self.model, self.road, NUMPY)
         out[:] = np.stack(cols, axis=1)
         return out
+
+    def control(self, z: np.ndarray, actions: np.ndarray, z_out: np.ndarray, obs: np.ndarray, code: np.ndarray,
+                frac: np.ndarray) -> None:
+        """One env control step for N cars, into the given arrays: z (N, 16), actions (N, 2) in [-1, 1] (clipped),
+        z_out (N, 16), obs (N, 27) float64, code (N,) float64 termination codes, frac (N,) finish fractions.
+        All arrays float64 and C-contiguous."""
+        if self._lib is not None:
+            failed = self._lib.uturn_control(z.shape[0], self.substeps, z.ctypes.data, actions.ctypes.data,
+                                             z_out.ctypes.data, obs.ctypes.data, code.ctypes.data, frac.ctypes.data)
+            if failed:  # pragma: no cover
+                raise RuntimeError("the compiled model reported an evaluation failure")
+            return
+        cols = [z[:, i] for i in range(N_SIM)]
+        with np.errstate(all="ignore"):
+            rates = episode.control_rates(cols, [actions[:, 0], actions[:, 1]], self.model, self.dt, NUMPY)
+            nxt = cols
+            for _ in range(self.substeps):
+                nxt = rk4_substep(nxt, rates, self.h, self.model, self.road, NUMPY)
+            after = np.stack(nxt, axis=1)
+            finite = np.isfinite(after).all(axis=1)
+            after[~finite] = z[~finite]
+            z_end, ob, cd, fr = episode.control_outcome(cols, list(after.T), self.model, self.road, NUMPY)
+        z_out[:] = np.stack(z_end, axis=1)
+        obs[:] = np.stack(np.broadcast_arrays(*ob), axis=1)
+        code[:] = np.where(finite, cd, episode.DIVERGED)
+        frac[:] = np.where(finite, fr, 1.0)
+
+    def observe(self, z: np.ndarray) -> np.ndarray:
+        """(N, 27) float64 observations of the states z (N, 16), as a control step would report them."""
+        cols = list(z.T)
+        _, ob, _, _ = episode.control_outcome(cols, cols, self.model, self.road, NUMPY)
+        return np.stack(np.broadcast_arrays(*ob), axis=1)

@@ -16,10 +16,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import episode
-from .backend import NUMPY
-from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SS, V, trim_state
+from .dynamics import ALPHA, BETA, N_SIM, N_STATES, OMEGA, SS, STEER, TORQUE, V, trim_state
 from .env import UTurnEnv, start_conditions
-from .simulate import N_SIM, STEER, TORQUE
 
 
 class UTurnVectorEnv(VectorEnv):
@@ -66,7 +64,8 @@ class UTurnVectorEnv(VectorEnv):
         n = self.num_envs
         self._z = np.zeros((n, N_SIM))
         self._next = np.zeros((n, N_SIM))
-        self._rates = np.zeros((n, 2))
+        self._obs = np.zeros((n, episode.OBSERVATION_SIZE))
+        self._code, self._frac = np.zeros(n), np.zeros(n)
         self.time = np.zeros(n)
         self.steps = np.zeros(n, dtype=np.int64)
         self._needs_reset = np.zeros(n, dtype=bool)
@@ -104,30 +103,21 @@ class UTurnVectorEnv(VectorEnv):
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         a = check_actions(actions, self.num_envs)
         restart = np.flatnonzero(self._needs_reset) if self.autoreset_mode == AutoresetMode.NEXT_STEP else []
-        z, dt = self._z, self.control_period
-        steer_rate, torque_rate = episode.driver_rates(z[:, STEER], z[:, TORQUE], a[:, 0], a[:, 1],
-                                                       self.model.limits, dt, NUMPY)
-        self._rates[:, 0], self._rates[:, 1] = steer_rate, torque_rate
-        before = z.copy()
-        self.integrator.step(self._z, self._rates, self._next)
+        before = self._z
+        self.integrator.control(before, a, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
         z = self._z
-        z[:, TORQUE] = np.where(z[:, TORQUE] > 0,
-                                np.minimum(z[:, TORQUE], episode.power_cap(z.T, self.model, NUMPY)), z[:, TORQUE])
-
-        finite = np.isfinite(z).all(axis=1)
-        z[~finite] = before[~finite]
-        code = np.where(finite, episode.termination(z.T, self.model, self.road, NUMPY), episode.DIVERGED)
+        code = self._code.astype(np.int64)
         finished = code == episode.FINISHED
-        frac = np.where(finished, episode.finish_fraction(before[:, SS], z[:, SS], self.road.length, NUMPY), 1.0)
-        elapsed = frac * dt
+        frac = self._frac
+        elapsed = frac * self.control_period
         self.time += elapsed
         self.steps += 1
         length = self.road.length
-        progress = np.where(finite, np.minimum(z[:, SS], length) - np.minimum(before[:, SS], length), 0.0)
+        progress = np.minimum(z[:, SS], length) - np.minimum(before[:, SS], length)
         reward_time = -elapsed
         reward_progress = self._template.progress_weight * progress / self._template.reference_speed
-        crashed = (code != episode.RUNNING) & ~finished
+        crashed = code > episode.FINISHED
         reward_penalty = np.where(crashed, -self._template.crash_penalty, 0.0)
         reward = reward_time + reward_progress + reward_penalty
         terminated = code != episode.RUNNING
@@ -156,9 +146,9 @@ class UTurnVectorEnv(VectorEnv):
         done = terminated | truncated
         if self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._needs_reset = done
-            return self._observation(), reward, terminated, truncated, info
+            return self._observation(fresh=len(restart) > 0), reward, terminated, truncated, info
         # SAME_STEP: report the final observation and reset the finished cars now
-        final_obs = self._observation()
+        final_obs = self._observation(fresh=False)
         ended = np.flatnonzero(done)
         if len(ended):
             self._reset_cars(ended)
@@ -166,7 +156,7 @@ class UTurnVectorEnv(VectorEnv):
             info["_final_obs"] = done.copy()
             info["final_info"] = {k: v for k, v in info.items() if not k.startswith("final")}
             info["_final_info"] = done.copy()
-        return self._observation(), reward, terminated, truncated, info
+        return self._observation(fresh=len(ended) > 0), reward, terminated, truncated, info
 
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
@@ -177,9 +167,9 @@ class UTurnVectorEnv(VectorEnv):
             self.time[i] = 0.0
             self.steps[i] = 0
 
-    def _observation(self) -> np.ndarray:
-        obs = np.stack(episode.observe(self._z.T, self.model, self.road, NUMPY), axis=1).astype(np.float32)
-        return np.clip(obs, self.single_observation_space.low, self.single_observation_space.high, out=obs)
+    def _observation(self, fresh: bool = True) -> np.ndarray:
+        """Observations of all cars; after a control step (fresh=False) the step's own ones are reused."""
+        return (self.integrator.observe(self._z) if fresh else self._obs).astype(np.float32)
 
     def _info(self) -> dict[str, Any]:
         return {"state": self._z[:, :N_STATES].copy(), "steer": self._z[:, STEER].copy(),

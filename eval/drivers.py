@@ -1,0 +1,304 @@
+"""Drivers for the leaderboard: the built-in ones, the training runs, and user plug-ins.
+
+Every driver is a callable ``obs -> action`` (``np.ndarray`` of shape (2,) in [-1, 1]); if it has ``reset()`` that is
+called at each episode start (:func:`uturn_env.evaluation.rollout`). The leaderboard works on :class:`DriverSource`
+objects: a name and ``make(tyre, layout)`` that returns the driver for one cell, or ``None`` where the source has no
+driver for that cell (no shipped optimum, no trained model, a run trained on another cell), so the cell is skipped
+for that source instead of failing.
+
+Built-in sources (``--drivers``):
+
+=================  ======================================================================================
+``ocp``            the shipped OCP optimum (``uturn_env/data/optima/``) replayed open loop
+                   (:class:`uturn_env.ocp.ReplayDriver`)
+``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
+``sac``            the shipped SAC driver of the cell (``models/tyre{T}_{layout}/``, :func:`agents.load`)
+``run:<name>``     a training run's best checkpoint ``runs/<name>/best/``, in the cell it was trained on
+``runs``           all of ``runs/*/best``
+=================  ======================================================================================
+
+Plug-ins (``--driver SPEC``, repeatable; ``LABEL=SPEC`` names the rows ``LABEL``):
+
+* ``path/to/model.zip``: a stable-baselines3 model file. The algorithm is ``--algo`` if given, else read from the
+  policy class stored in the file, else SAC, TD3, PPO, DDPG, A2C are tried in turn. It drives deterministically
+  (``model.predict(obs, deterministic=True)``) in every cell; observation normalisation wrappers (VecNormalize) are
+  not applied, so the model must take the raw UTurn-v0 observation.
+* ``package.module:attribute``: an importable callable, resolved by its signature:
+
+  - one required positional parameter: it *is* the driver (``obs -> action``), used in every cell;
+  - two required positional parameters, or parameters named ``tyre`` and ``layout``: it is a *factory*, called once
+    per cell as ``attribute(tyre, layout)`` (tyre an int 1-4, layout ``"awd"``/``"fwd"``/``"rwd"``); it returns the
+    driver for that cell, or ``None`` to skip the cell. Classes work the same way (their ``__init__`` signature).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import json
+import re
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = ROOT / "runs"
+BUILTIN_NAMES = ("ocp", "reference", "sac", "runs")
+SB3_ALGOS = ("SAC", "TD3", "PPO", "DDPG", "A2C")
+
+Driver = Callable[[np.ndarray], Any]
+Factory = Callable[[int, str], "Driver | None"]
+
+
+class DriverSpecError(ValueError):
+    """A ``--driver`` / ``--drivers`` value that cannot be turned into a driver; the message names the value."""
+
+
+@dataclass
+class DriverSource:
+    """A named source of drivers: ``make(tyre, layout)`` gives the driver of a cell, or None (cell skipped)."""
+
+    name: str
+    factory: Factory
+    cells: tuple[tuple[int, str], ...] | None = None  # the only cells it drives in (None: any)
+    kind: str = "plugin"  # "ocp", "reference", "sac", "run", "plugin"
+    _cache: dict[tuple[int, str], Driver | None] = field(default_factory=dict, repr=False)
+
+    def make(self, tyre: int, layout: str) -> Driver | None:
+        key = (int(tyre), layout)
+        if self.cells is not None and key not in self.cells:
+            return None
+        if key not in self._cache:
+            self._cache[key] = self.factory(*key)
+        return self._cache[key]
+
+
+# ------------------------------------------------------------------------------------------------------- built-ins
+def _ocp_driver(tyre: int, layout: str) -> Driver | None:
+    from uturn_env.ocp import ReplayDriver, load_optimum
+
+    try:
+        return ReplayDriver(load_optimum(tyre, layout))
+    except FileNotFoundError:
+        return None
+
+
+def _reference_driver(tyre: int, layout: str) -> Driver:
+    from uturn_env.drivers import PathFollower
+
+    return PathFollower(tyre=tyre)
+
+
+def _sac_driver(tyre: int, layout: str) -> Driver | None:
+    import agents
+
+    try:
+        return agents.load(tyre, layout)
+    except FileNotFoundError:
+        return None
+
+
+def run_cell(folder: Path) -> tuple[int, str]:
+    """The (tyre, layout) a training run checkpoint was trained on, from its ``config.json``."""
+    from agents.config import load_config
+
+    config = load_config(folder / "config.json")
+    return int(config.tyre), str(config.layout)
+
+
+def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
+    """``run:<name>``: the best checkpoint of ``runs/<name>/``, in its own cell only."""
+    folder = Path(runs_dir) / name / "best"
+    if not (folder / "policy.pt").is_file() or not (folder / "config.json").is_file():
+        raise DriverSpecError(f"run:{name}: no checkpoint in {folder} (expected policy.pt and config.json)")
+    cell = run_cell(folder)
+
+    def make(tyre: int, layout: str) -> Driver:
+        from agents import SACDriver
+
+        return SACDriver(folder)
+
+    return DriverSource(f"run:{name}", make, cells=(cell,), kind="run")
+
+
+def discover_runs(runs_dir: Path = RUNS) -> list[DriverSource]:
+    """Every ``runs/*/best`` checkpoint, sorted by run name."""
+    runs_dir = Path(runs_dir)
+    if not runs_dir.is_dir():
+        return []
+    return [run_source(best.parent.name, runs_dir) for best in sorted(runs_dir.glob("*/best"))
+            if (best / "policy.pt").is_file() and (best / "config.json").is_file()]
+
+
+def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -> list[DriverSource]:
+    """The built-in sources by name (see the module docstring); None: all of them (ocp, reference, sac, runs)."""
+    names = list(BUILTIN_NAMES) if names is None else [n.strip() for n in names if n.strip()]
+    sources: list[DriverSource] = []
+    for name in names:
+        if name == "ocp":
+            sources.append(DriverSource("ocp", _ocp_driver, kind="ocp"))
+        elif name == "reference":
+            sources.append(DriverSource("reference", _reference_driver, kind="reference"))
+        elif name == "sac":
+            sources.append(DriverSource("sac", _sac_driver, kind="sac"))
+        elif name == "runs":
+            sources.extend(discover_runs(runs_dir))
+        elif name.startswith("run:"):
+            sources.append(run_source(name[4:], runs_dir))
+        else:
+            raise DriverSpecError(f"unknown driver {name!r} in --drivers: allowed are {', '.join(BUILTIN_NAMES)}, "
+                                  "run:<name> (use --driver for a model file or a module:function)")
+    return sources
+
+
+# ------------------------------------------------------------------------------------------------------- SB3 models
+class SB3Driver:
+    """A stable-baselines3 model as a deterministic driver."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        action, _ = self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        return np.asarray(action, dtype=np.float32)
+
+
+def _stored_algo(path: Path) -> str | None:
+    """The algorithm named by the policy class stored in an SB3 zip (``stable_baselines3.<algo>.policies``)."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+    module = str(data.get("policy_class", {}).get("__module__", ""))
+    match = re.match(r"stable_baselines3\.(\w+)\.policies", module)
+    if match and match.group(1).upper() in SB3_ALGOS:
+        return match.group(1).upper()
+    return None
+
+
+def load_sb3(path: str | Path, algo: str | None = None) -> SB3Driver:
+    """Load an SB3 model file with ``algo`` (SAC, TD3, PPO, DDPG, A2C), or the stored one, or each in turn."""
+    import stable_baselines3
+
+    from uturn_env.episode import OBSERVATION_SIZE
+
+    path = Path(path)
+    if not path.is_file():
+        raise DriverSpecError(f"--driver {str(path)!r}: no such model file")
+    if algo is not None and algo.upper() not in SB3_ALGOS:
+        raise DriverSpecError(f"--algo {algo!r}: allowed are {', '.join(SB3_ALGOS)}")
+    if algo is not None:
+        order = [algo.upper()]
+    else:
+        stored = _stored_algo(path)
+        order = ([stored] if stored else []) + [a for a in SB3_ALGOS if a != stored]
+    errors = []
+    for name in order:
+        try:
+            model = getattr(stable_baselines3, name).load(path, device="cpu")
+            break
+        except Exception as err:  # noqa: BLE001 - a wrong algorithm fails in many ways; try the next one
+            errors.append(f"{name}: {type(err).__name__}: {err}")
+    else:
+        raise DriverSpecError(f"--driver {str(path)!r}: not loadable as a stable-baselines3 model "
+                              f"({'; '.join(errors)})")
+    obs_shape, act_shape = model.observation_space.shape, model.action_space.shape
+    if obs_shape != (OBSERVATION_SIZE,) or act_shape != (2,):
+        raise DriverSpecError(f"--driver {str(path)!r}: the model takes observations {obs_shape} and gives actions "
+                              f"{act_shape}; UTurn-v0 needs ({OBSERVATION_SIZE},) and (2,)")
+    return SB3Driver(model)
+
+
+# ------------------------------------------------------------------------------------------------------- callables
+def _is_factory(obj: Any, spec: str) -> bool:
+    """True for a (tyre, layout) factory, False for an ``obs -> action`` driver (see the module docstring)."""
+    try:
+        params = list(inspect.signature(obj).parameters.values())
+    except (TypeError, ValueError):
+        return False  # builtins without a signature: treat as a driver
+    positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    required = [p for p in positional if p.default is p.empty]
+    names = {p.name for p in params}
+    if {"tyre", "layout"} <= names or len(required) == 2:
+        return True
+    if len(required) == 1 or (not required and positional):
+        return False
+    raise DriverSpecError(f"--driver {spec!r}: {obj!r} must take one argument (obs -> action) or two "
+                          f"(tyre, layout) -> driver; its signature is {inspect.signature(obj)}")
+
+
+def load_callable(spec: str) -> tuple[Factory, bool]:
+    """Import ``package.module:attribute``; returns (factory(tyre, layout), is_factory)."""
+    module_name, _, attr_path = spec.partition(":")
+    if not module_name or not attr_path:
+        raise DriverSpecError(f"--driver {spec!r}: expected package.module:function")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as err:
+        raise DriverSpecError(f"--driver {spec!r}: cannot import module {module_name!r}: {err}") from err
+    for part in attr_path.split("."):
+        if not hasattr(obj, part):
+            raise DriverSpecError(f"--driver {spec!r}: module {module_name!r} has no attribute {attr_path!r}")
+        obj = getattr(obj, part)
+    if not callable(obj):
+        raise DriverSpecError(f"--driver {spec!r}: {attr_path!r} is not callable")
+    if _is_factory(obj, spec):
+        return obj, True
+    driver = obj
+    return (lambda tyre, layout: driver), False
+
+
+# ------------------------------------------------------------------------------------------------------- plug-ins
+def plugin_source(spec: str, algo: str | None = None) -> DriverSource:
+    """One ``--driver`` value: ``[LABEL=]path/to/model.zip`` or ``[LABEL=]package.module:attribute``."""
+    text = spec.strip()
+    label = None
+    head, sep, tail = text.partition("=")
+    if sep and head and re.fullmatch(r"[\w.:+-]+", head) and tail:
+        label, text = head, tail
+    if text.endswith(".zip") or Path(text).is_file():
+        path = Path(text)
+        if not path.is_file():
+            raise DriverSpecError(f"--driver {spec!r}: no such model file {str(path)!r}")
+        loaded: list[SB3Driver] = []
+
+        def make(tyre: int, layout: str) -> Driver:
+            if not loaded:
+                loaded.append(load_sb3(path, algo))
+            return loaded[0]
+
+        make(0, "")  # load now, so that a bad file fails before any evaluation starts
+        return DriverSource(label or path.stem, make)
+    if re.fullmatch(r"[A-Za-z_][\w.]*:[A-Za-z_][\w.]*", text):
+        factory, _ = load_callable(text)
+
+        def make_checked(tyre: int, layout: str) -> Driver | None:
+            driver = factory(tyre, layout)
+            if driver is not None and not callable(driver):
+                raise DriverSpecError(f"--driver {spec!r}: the factory returned {driver!r} for tyre {tyre} "
+                                      f"{layout}, which is not a driver (obs -> action) nor None")
+            return driver
+
+        return DriverSource(label or text, make_checked)
+    raise DriverSpecError(f"--driver {spec!r}: not a model file (.zip) nor package.module:function")
+
+
+def resolve_sources(drivers: Sequence[str] | None = None, plugins: Sequence[str] = (), algo: str | None = None,
+                    runs_dir: Path = RUNS) -> list[DriverSource]:
+    """The leaderboard's sources: built-ins by name (None: all), then the plug-ins; names must be unique."""
+    sources = builtin_sources(drivers, runs_dir) + [plugin_source(spec, algo) for spec in plugins]
+    seen: set[str] = set()
+    for source in sources:
+        if source.name in seen:
+            raise DriverSpecError(f"driver name {source.name!r} appears twice: label one with LABEL=SPEC")
+        seen.add(source.name)
+    return sources
+
+
+__all__ = ["BUILTIN_NAMES", "DriverSource", "DriverSpecError", "SB3Driver", "builtin_sources", "discover_runs",
+           "load_callable", "load_sb3", "plugin_source", "resolve_sources", "run_cell", "run_source"]

@@ -1,0 +1,88 @@
+"""train.py and agents/: a smoke run, resume, bad input, and the shipped drivers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import agents
+from agents.config import resolve
+from uturn_env import UTurnEnv
+from uturn_env.evaluation import rollout
+from uturn_env.paper import CELLS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_train(*args):
+    return subprocess.run([sys.executable, "train.py", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_train_smoke_and_resume(tmp_path):
+    out = tmp_path / "run"
+    common = ["--tyre", "2", "--layout", "rwd", "--out", str(out), "--no-progress", "--eval-freq", "150",
+              "--checkpoint-freq", "150"]
+    first = run_train(*common, "--timesteps", "300")
+    assert first.returncode == 0, first.stderr[-2000:]
+    state = json.loads((out / "checkpoints" / "state.json").read_text())
+    assert state["timesteps"] == 300
+    config = json.loads((out / "config.json").read_text())
+    assert config["tyre"] == 2 and config["layout"] == "rwd" and config["timesteps"] == 300
+    driver = agents.SACDriver(out / "final")
+    obs, _ = UTurnEnv(2, "rwd").reset(seed=0)
+    assert driver(obs).shape == (2,)
+    again = run_train(*common, "--timesteps", "300")
+    assert again.returncode == 2 and "--resume" in again.stderr
+    resumed = run_train(*common, "--timesteps", "450", "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming" in resumed.stdout and "at 300 steps" in resumed.stdout
+    assert json.loads((out / "checkpoints" / "state.json").read_text())["timesteps"] == 450
+    rows = (out / "eval.csv").read_text().splitlines()
+    assert len(rows) >= 4 and rows[0].startswith("time,")
+
+
+def test_train_bad_arguments(tmp_path):
+    bad = run_train("--tyre", "7", "--layout", "awd", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown tyre 7" in bad.stderr
+    bad = run_train("--tyre", "1", "--layout", "4wd", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown layout '4wd'" in bad.stderr
+    missing = run_train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "none"), "--resume")
+    assert missing.returncode == 2 and "no checkpoint" in missing.stderr
+
+
+def test_config_resolution():
+    config = resolve(4, "AWD", {"seed": 3, "timesteps": None})
+    assert config.layout == "awd" and config.seed == 3
+    assert config.timesteps == 80000  # the tyre 4 blocks of agents/sac.toml
+    assert resolve(1, "awd").timesteps == 60000
+    with pytest.raises(ValueError, match="unknown hyperparameter"):
+        resolve(1, "awd", {"learning_rat": 1.0})
+
+
+def test_corrupt_model_file_gives_clear_error(tmp_path):
+    folder = tmp_path / "m"
+    folder.mkdir()
+    (folder / "config.json").write_text(resolve(1, "awd").to_json())
+    (folder / "policy.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a valid policy file"):
+        agents.SACDriver(folder)
+    with pytest.raises(FileNotFoundError, match="no trained driver"):
+        agents.SACDriver(tmp_path)
+
+
+SHIPPED = [cell for cell in CELLS if agents.model_folder(*cell).exists()]
+
+
+@pytest.mark.parametrize("tyre,layout", SHIPPED)
+def test_shipped_driver_reproduces_its_recorded_time(tyre, layout):
+    driver = agents.load(tyre, layout)
+    recorded = driver.meta["time"]
+    episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
+    if np.isnan(recorded):
+        assert not episode.finished
+    else:
+        assert episode.finished and episode.time == pytest.approx(recorded, rel=0.01)
