@@ -25,10 +25,12 @@ Plug-ins (``--driver SPEC``, repeatable; ``LABEL=SPEC`` names the rows ``LABEL``
   not applied, so the model must take the raw UTurn-v0 observation.
 * ``package.module:attribute``: an importable callable, resolved by its signature:
 
-  - one required positional parameter: it *is* the driver (``obs -> action``), used in every cell;
-  - two required positional parameters, or parameters named ``tyre`` and ``layout``: it is a *factory*, called once
-    per cell as ``attribute(tyre, layout)`` (tyre an int 1-4, layout ``"awd"``/``"fwd"``/``"rwd"``); it returns the
-    driver for that cell, or ``None`` to skip the cell. Classes work the same way (their ``__init__`` signature).
+  - a *factory*, called once per cell, returns the driver of that cell or ``None`` to skip the cell: a callable
+    with parameters named ``tyre`` and ``layout`` (called ``attribute(tyre=T, layout=L)``, T an int 1-4, L ``"awd"``,
+    ``"fwd"`` or ``"rwd"``), or with two required positional parameters (``attribute(T, L)``), or a class taking
+    ``tyre`` only (``attribute(tyre=T)``, e.g. ``uturn_env.drivers:PathFollower``) or nothing (``attribute()``);
+  - otherwise a function or callable object with one required positional parameter *is* the driver
+    (``obs -> action``), used in every cell.
 """
 
 from __future__ import annotations
@@ -82,9 +84,10 @@ def _ocp_driver(tyre: int, layout: str) -> Driver | None:
     from uturn_env.ocp import ReplayDriver, load_optimum
 
     try:
-        return ReplayDriver(load_optimum(tyre, layout))
+        result = load_optimum(tyre, layout)
     except FileNotFoundError:
         return None
+    return ReplayDriver(result) if result.success else None
 
 
 def _reference_driver(tyre: int, layout: str) -> Driver:
@@ -215,25 +218,32 @@ def load_sb3(path: str | Path, algo: str | None = None) -> SB3Driver:
 
 
 # ------------------------------------------------------------------------------------------------------- callables
-def _is_factory(obj: Any, spec: str) -> bool:
-    """True for a (tyre, layout) factory, False for an ``obs -> action`` driver (see the module docstring)."""
+def _as_factory(obj: Any, spec: str) -> Factory | None:
+    """``obj`` as a (tyre, layout) factory, or None if it is itself a driver ``obs -> action`` (module docstring)."""
     try:
         params = list(inspect.signature(obj).parameters.values())
     except (TypeError, ValueError):
-        return False  # builtins without a signature: treat as a driver
+        return None  # builtins without a signature: treat as a driver
     positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
-    required = [p for p in positional if p.default is p.empty]
-    names = {p.name for p in params}
-    if {"tyre", "layout"} <= names or len(required) == 2:
-        return True
-    if len(required) == 1 or (not required and positional):
-        return False
-    raise DriverSpecError(f"--driver {spec!r}: {obj!r} must take one argument (obs -> action) or two "
-                          f"(tyre, layout) -> driver; its signature is {inspect.signature(obj)}")
+    required = [p for p in params if p.default is p.empty and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    by_name = {p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    required_names = {p.name for p in required}
+    if {"tyre", "layout"} <= by_name and required_names <= {"tyre", "layout"}:
+        return lambda tyre, layout: obj(tyre=tyre, layout=layout)
+    if "tyre" in by_name and required_names <= {"tyre"} and (inspect.isclass(obj) or required_names):
+        return lambda tyre, layout: obj(tyre=tyre)
+    if len(required) == 2 and all(p in positional for p in required):
+        return lambda tyre, layout: obj(tyre, layout)
+    if inspect.isclass(obj) and not required:
+        return lambda tyre, layout: obj()
+    if not inspect.isclass(obj) and len(positional) >= 1 and len(required) <= 1:
+        return None
+    raise DriverSpecError(f"--driver {spec!r}: {obj!r} must take one argument (obs -> action) or (tyre, layout) "
+                          f"and return a driver; its signature is {inspect.signature(obj)}")
 
 
 def load_callable(spec: str) -> tuple[Factory, bool]:
-    """Import ``package.module:attribute``; returns (factory(tyre, layout), is_factory)."""
+    """Import ``package.module:attribute``; returns (factory(tyre, layout), whether the attribute is a factory)."""
     module_name, _, attr_path = spec.partition(":")
     if not module_name or not attr_path:
         raise DriverSpecError(f"--driver {spec!r}: expected package.module:function")
@@ -247,8 +257,9 @@ def load_callable(spec: str) -> tuple[Factory, bool]:
         obj = getattr(obj, part)
     if not callable(obj):
         raise DriverSpecError(f"--driver {spec!r}: {attr_path!r} is not callable")
-    if _is_factory(obj, spec):
-        return obj, True
+    factory = _as_factory(obj, spec)
+    if factory is not None:
+        return factory, True
     driver = obj
     return (lambda tyre, layout: driver), False
 

@@ -127,13 +127,14 @@ def parse_cells(text: str | None) -> list[tuple[int, str]]:
 
 
 def load_optimum(tyre: int, layout: str) -> Any | None:
-    """The shipped optimum of a cell, or None where none is shipped (gap columns then NaN)."""
+    """The shipped optimum of a cell, or None where none is shipped or its solve failed (gap columns then NaN)."""
     from uturn_env.ocp import load_optimum as load
 
     try:
-        return load(tyre, layout)
+        result = load(tyre, layout)
     except FileNotFoundError:
         return None
+    return result if result.success else None  # a failed solve is no optimum
 
 
 def _seed_globals(seed: int) -> None:

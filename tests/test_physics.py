@@ -197,9 +197,17 @@ def test_backends_agree():
         one = derivatives(list(z[k, :N_STATES]), (z[k, 14], z[k, 15]), model, 0.1, MATH)
         np.testing.assert_allclose(batch[:, k], one, rtol=1e-13, atol=1e-12)
     rates = rng.uniform(-1, 1, (50, 2))
-    c_out = Integrator(model, U_TURN, 0.05, 5, "c").step(z, rates)
-    np_out = Integrator(model, U_TURN, 0.05, 5, "numpy").step(z, rates)
-    np.testing.assert_allclose(c_out, np_out, rtol=1e-10, atol=1e-10)
+    c_int, np_int = Integrator(model, U_TURN, 0.05, 5, "c"), Integrator(model, U_TURN, 0.05, 5, "numpy")
+    np.testing.assert_allclose(c_int.step(z, rates), np_int.step(z, rates), rtol=1e-10, atol=1e-10)
+    # the whole control step (rates, RK4, power cap, observation, termination, finish fraction)
+    outs = []
+    for integ in (c_int, np_int):
+        arrays = (np.empty_like(z), np.empty((50, 27)), np.empty(50), np.empty(50))
+        integ.control(z, rates, *arrays)
+        outs.append(arrays)
+    for c_arr, np_arr in zip(*outs):
+        np.testing.assert_allclose(c_arr, np_arr, rtol=1e-10, atol=1e-10)
+    assert len(set(outs[0][2])) > 1  # the random states end in several different ways
 
 
 def test_guards_inactive_in_normal_range():

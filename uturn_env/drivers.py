@@ -25,13 +25,14 @@ class PathFollower:
     limits: DriverLimits = DRIVER_LIMITS
     control_period: float = 0.05  # [s] the env's control period
     half_width: float = 5.0  # [m] the road's half-width
-    grip_use: float = 0.8  # [-] share of D used in corners
+    grip_use: float = 0.75  # [-] share of D used in corners
     brake_use: float = 0.5  # [-] share of D used to brake before a corner
     inside_offset: float = 1.5  # [m] aim this far inside in a corner (per unit of K * 10 m)
     offset_gain: float = 0.08  # [rad/m] steer per metre of offset error
-    heading_gain: float = 1.2  # [rad/rad] steer per radian of velocity heading error
-    drift_gain: float = 1.0  # [rad/rad] counter-steer per radian of drift
-    slip_limit: float = 0.08  # [-] traction control: cut the torque when a wheel's slip exceeds this
+    heading_gain: float = 0.8  # [rad/rad] steer per radian of velocity heading error
+    drift_gain: float = 1.5  # [rad/rad] counter-steer per radian of drift
+    yaw_gain: float = 0.15  # [s] steer per rad/s of yaw rate above the path's V K (catches oversteer)
+    slip_limit: float = 0.1  # [-] traction control: cut the torque when a wheel's slip exceeds this
     max_brake: float = 0.12  # [m] most negative torque used (keeps the rear wheels from locking)
     speed_gain: float = 2.0  # [1/s] desired acceleration per m/s of speed error
 
@@ -50,8 +51,10 @@ class PathFollower:
         # steering: feed-forward on the curvature a little ahead, feedback on offset and velocity heading
         k_ahead = curv[1]
         target_offset = self.inside_offset * k_ahead * episode.CURVATURE_SCALE
+        yaw_rate = float(obs[2]) * episode.YAW_RATE_SCALE
         steer_target = (veh.wheelbase * k_ahead - self.offset_gain * (offset - target_offset)
-                        - self.heading_gain * (heading + drift) + self.drift_gain * drift)
+                        - self.heading_gain * (heading + drift) + self.drift_gain * drift
+                        - self.yaw_gain * (yaw_rate - speed * curv[0]))
         steer_target = max(-lim.max_steer, min(lim.max_steer, steer_target))
         # speed: friction-limited corner speed, braking back from every previewed point
         mu = self._tyre.D
@@ -61,7 +64,9 @@ class PathFollower:
                 v_corner = math.sqrt(self.grip_use * mu * g / abs(k))
                 target = min(target, math.sqrt(v_corner**2 + 2 * self.brake_use * mu * g * dist))
         accel = self.speed_gain * (target - speed)
-        torque_target = max(accel * veh.wheel_radius / g, -self.max_brake)
+        # brake less while cornering: the light rear axle saturates under combined braking and cornering
+        max_brake = self.max_brake * max(0.2, 1.0 - abs(curv[0]) * episode.CURVATURE_SCALE)
+        torque_target = max(accel * veh.wheel_radius / g, -max_brake)
         slip = max(float(obs[3]), float(obs[4]))
         if slip > self.slip_limit:  # traction control: back off in proportion to the excess slip
             torque_target = min(torque_target, torque * (1.0 - 5.0 * (slip - self.slip_limit)))

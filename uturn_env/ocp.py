@@ -67,6 +67,14 @@ SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 TRANSCRIPTIONS = ("radau", "legendre")
 FILE_FORMAT = 1  # version of the .npz layout written by OCPResult.save
 
+#: Table 4 of the paper (MODEL.md §10): (tyre, layout) -> (manoeuvre time [s], exit speed [km/h]).
+PAPER_TABLE4: dict[tuple[int, str], tuple[float, float]] = {
+    (1, "awd"): (6.140, 73.0), (1, "fwd"): (6.223, 70.0), (1, "rwd"): (6.510, 67.0),
+    (2, "awd"): (7.375, 67.0), (2, "fwd"): (7.601, 57.0), (2, "rwd"): (8.094, 51.0),
+    (3, "awd"): (7.400, 66.0), (3, "fwd"): (7.860, 55.0), (3, "rwd"): (8.369, 49.0),
+    (4, "awd"): (7.850, 59.0), (4, "fwd"): (8.572, 50.0), (4, "rwd"): (9.215, 44.0),
+}
+
 #: OCP state vector: the vehicle states other than ss (which is the independent variable), then the driver, then t.
 VEHICLE_STATES = tuple(i for i in range(N_STATES) if i != SS)
 OCP_NAMES = tuple(STATE_NAMES[i] for i in VEHICLE_STATES) + ("steer", "torque", "t")
@@ -326,10 +334,11 @@ def solve(
     road: Road | None = None,
     vehicle: Vehicle | None = None,
     limits: DriverLimits | None = None,
-    mesh: int | float = 1.0,
+    mesh: int | float = 60,
     degree: int = 3,
     transcription: str = "radau",
     torque_switch_width: float = 1e-3,
+    rate_penalty: float = 1e-4,
     warm_start: OCPResult | None = None,
     ipopt_options: dict[str, Any] | None = None,
     verbose: bool = False,
@@ -344,6 +353,9 @@ def solve(
         torque_switch_width: [m] width of the smooth drive/brake switch of the torque split (eq. 28, see
             :func:`uturn_env.dynamics.rear_share`); the blend only differs from the exact switch for |gamma_t| of a
             few widths, i.e. a few 1e-3 M g r of torque while the torque changes sign.
+        rate_penalty: weight of the regularisation rate_penalty * sum_k h_k |u_k / u_max|^2 added to t_f / 10 s:
+            it removes the chattering of the singular arcs, which stalls IPOPT on fine meshes; its cost on the
+            manoeuvre time is measured in docs/limit_sensitivity.md and results/table4.md (< 0.1 %).
         warm_start: a previous result, interpolated on ss as the initial guess (any mesh, any cell).
         ipopt_options: IPOPT options overriding the defaults (names without the "ipopt." prefix).
         verbose: print IPOPT's iterations.
@@ -480,6 +492,8 @@ def solve(
     # ---- solve
     w_all = ca.vertcat(*w)
     objective = w[-1][I_TIME]  # t at ss = L, scaled (29)
+    if rate_penalty > 0:  # optional regularisation: rate_penalty * sum over intervals of |u / u_max|^2 * width
+        objective = objective + rate_penalty * sum(widths[k] * ca.sumsqr(w[i]) for k, i in enumerate(u_blocks))
     nlp = {"x": w_all, "f": objective, "g": ca.vertcat(*g)}
     options = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_iter": 15, "max_iter": 1000,
                "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
@@ -488,6 +502,8 @@ def solve(
     options.update(ipopt_options or {})
     solver = ca.nlpsol("uturn_ocp", "ipopt", nlp, {"expand": True, "print_time": verbose,
                                                    "ipopt": options})
+    if verbose:
+        print(f"NLP built in {_time.perf_counter() - started:.2f} s")
     solution = solver(x0=np.concatenate(w0), lbx=np.concatenate(w_lo), ubx=np.concatenate(w_hi),
                       lbg=np.concatenate(g_lo), ubg=np.concatenate(g_hi))
     stats = solver.stats()
@@ -515,6 +531,44 @@ def solve(
         states=states, steer=values[:, I_STEER], torque=values[:, I_TORQUE], mesh=edges,
         steer_rate=u_opt[:, 0], torque_rate=u_opt[:, 1], limits=lim, degree=degree, transcription=transcription,
     )
+
+
+def solve_cold(tyre: TyreLike, layout: LayoutLike, *, coarse_mesh: int | float = 30, coarse_degree: int = 2,
+               **kwargs: Any) -> OCPResult:
+    """Solve without a previous solution: first on a coarse mesh from :func:`friction_guess`, then on the requested
+    mesh warm-started from it. ``kwargs`` go to both :func:`solve` calls (except ``mesh``/``degree``, final only).
+    The returned wall_time is the sum of both solves."""
+    final = {k: kwargs.pop(k) for k in ("mesh", "degree") if k in kwargs}
+    kwargs.pop("warm_start", None)
+    coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, **kwargs)
+    fine = solve(tyre, layout, warm_start=coarse, **final, **kwargs)
+    return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
+
+
+#: The warm-start chain of :func:`solve_all`: surfaces in order of falling grip, AWD -> FWD -> RWD on each.
+CHAIN = tuple((tyre, layout) for tyre in (1, 2, 3, 4) for layout in ("awd", "fwd", "rwd"))
+
+
+def solve_all(cells: Any = CHAIN, *, on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
+    """Solve cells along a warm-start chain: each cell starts from the previous cell's solution; the first one, and
+    any cell whose warm solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called
+    after each cell; ``kwargs`` go to :func:`solve`."""
+    results: dict[tuple[int, str], OCPResult] = {}
+    previous: OCPResult | None = None
+    for tyre, layout in cells:
+        result = None
+        if previous is not None:
+            result = solve(tyre, layout, warm_start=previous, **kwargs)
+        if result is None or not result.success:
+            spent = result.wall_time if result is not None else 0.0
+            result = solve_cold(tyre, layout, **kwargs)
+            result = replace(result, wall_time=result.wall_time + spent)
+        results[(tyre, layout)] = result
+        if on_result is not None:
+            on_result(result)
+        if result.success:
+            previous = result
+    return results
 
 
 def _tyre_key(tyre: Tyre) -> int | str:
@@ -565,5 +619,5 @@ class ReplayDriver:
         return np.clip(np.array(action, dtype=np.float32), -1.0, 1.0)
 
 
-__all__ = ["OCPResult", "ReplayDriver", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "collocation_coefficients",
-           "friction_guess", "load", "load_optimum", "make_mesh", "optimum_path", "solve"]
+__all__ = ["PAPER_TABLE4", "OCPResult", "ReplayDriver", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "collocation_coefficients",
+           "friction_guess", "load", "load_optimum", "make_mesh", "optimum_path", "solve", "solve_all", "solve_cold", "CHAIN"]
