@@ -26,7 +26,7 @@ class PathFollower:
     control_period: float = 0.05  # [s] the env's control period
     half_width: float = 5.0  # [m] the road's half-width
     grip_use: float = 0.75  # [-] share of D used in corners
-    brake_use: float = 0.5  # [-] share of D used to brake before a corner
+    brake_use: float = 0.3  # [-] share of D used to brake before a corner
     inside_offset: float = 1.5  # [m] aim this far inside in a corner (per unit of K * 10 m)
     offset_gain: float = 0.08  # [rad/m] steer per metre of offset error
     heading_gain: float = 0.8  # [rad/rad] steer per radian of velocity heading error
