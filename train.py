@@ -28,6 +28,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-freq", type=int, help="env steps between deterministic evaluations")
     p.add_argument("--checkpoint-freq", type=int, help="env steps between checkpoints")
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument("--init-from", help="start from the weights of another run's checkpoint (runs/<name>/checkpoints/"
+                   "model.zip): transfer between cells; still pure RL, the replay buffer starts empty")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     return p.parse_args(argv)
 
@@ -40,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = resolve(args.tyre, args.layout, {
             "timesteps": args.timesteps, "seed": args.seed, "n_envs": args.n_envs, "device": args.device,
-            "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads})
+            "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads,
+            "init_from": args.init_from})
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

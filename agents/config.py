@@ -49,6 +49,7 @@ class TrainConfig:
     checkpoint_freq: int = 10000
     threads: int = 1
     device: str = "cpu"
+    init_from: str | None = None  # a checkpoint (model.zip) of another run whose weights start this one
 
     @property
     def cell(self) -> str:

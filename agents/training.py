@@ -178,6 +178,15 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
             raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or another --out")
         run_dir.mkdir(parents=True, exist_ok=True)
         model = build_model(config, env, run_dir / "tb")
+        if config.init_from:  # transfer between cells: start from another run's actor, critics and temperature
+            source = Path(config.init_from)
+            if not source.exists():
+                raise FileNotFoundError(f"--init-from: {source} does not exist")
+            try:
+                model.set_parameters(str(source), exact_match=True, device=config.device)
+            except Exception as err:  # noqa: BLE001 - wrong architecture or not an SB3 SAC file
+                raise ValueError(f"--init-from: cannot load {source} into this model: {err}") from err
+            print(f"initialised from {source}")
     write_atomic(run_dir / "config.json", config.to_json())
     callback = EvalCheckpointCallback(config, run_dir, best_score)
     remaining = config.timesteps - model.num_timesteps

@@ -43,6 +43,19 @@ def test_train_smoke_and_resume(tmp_path):
     assert json.loads((out / "checkpoints" / "state.json").read_text())["timesteps"] == 450
     rows = (out / "eval.csv").read_text().splitlines()
     assert len(rows) >= 4 and rows[0].startswith("time,")
+    # transfer: a new cell starts from this run's weights (no gradient step before learning_starts)
+    other = tmp_path / "transfer"
+    moved = run_train("--tyre", "3", "--layout", "rwd", "--out", str(other), "--no-progress", "--timesteps", "20",
+                      "--init-from", str(out / "checkpoints" / "model.zip"))
+    assert moved.returncode == 0, moved.stderr[-2000:]
+    import torch
+
+    source = torch.load(out / "final" / "policy.pt", weights_only=True)
+    copied = torch.load(other / "final" / "policy.pt", weights_only=True)
+    assert all(torch.equal(source[k], copied[k]) for k in source)
+    bad = run_train("--tyre", "3", "--layout", "rwd", "--out", str(tmp_path / "t2"), "--no-progress",
+                    "--timesteps", "20", "--init-from", str(tmp_path / "nope.zip"))
+    assert bad.returncode == 2 and "does not exist" in bad.stderr
 
 
 def test_train_bad_arguments(tmp_path):
