@@ -127,31 +127,41 @@ int uturn_batch(long n, int n_sub, const double* z, const double* rates, double*
   return failed;
 }
 
+static int control_one(work_t* wk, int n_sub, const double* zi, const double* ai, double* zo, double* ob,
+                       double* code, double* frac) {
+  double rates[2], next[NZ];
+  int failed = 0, finite = 1;
+  wk->arg[0] = zi; wk->arg[1] = ai; wk->res[0] = rates;
+  failed |= uturn_pre(wk->arg, wk->res, wk->iw, wk->w, 0);
+  failed |= integrate(wk, n_sub, zi, rates, next);
+  for (int k = 0; k < NZ; ++k) finite &= isfinite(next[k]) ? 1 : 0;
+  if (finite) return failed | outcome(wk, zi, next, zo, ob, code, frac);
+  failed |= outcome(wk, zi, zi, zo, ob, code, frac);
+  *code = DIVERGED; *frac = 1.0;
+  return failed;
+}
+
 /* one control step: driver rates, n_sub substeps, power cap, observation, termination code, finish fraction.
    A car whose state turns non-finite keeps its previous state and gets the code DIVERGED. */
 int uturn_control(long n, int n_sub, const double* z, const double* action, double* zout, double* obs,
                   double* code, double* frac) {
   int failed = 0;
-#pragma omp parallel if (n >= 256) reduction(|:failed)
+  if (n < 256) {  /* small batches (the single env): no thread team */
+    work_t wk;
+    if (work_alloc(&wk)) return 1;
+    for (long i = 0; i < n; ++i)
+      failed |= control_one(&wk, n_sub, z + i * NZ, action + 2 * i, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
+    work_free(&wk);
+    return failed;
+  }
+#pragma omp parallel reduction(|:failed)
   {
     work_t wk;
     if (work_alloc(&wk)) { failed = 1; } else {
 #pragma omp for schedule(static)
-      for (long i = 0; i < n; ++i) {
-        const double* zi = z + i * NZ;
-        double rates[2], next[NZ];
-        wk.arg[0] = zi; wk.arg[1] = action + 2 * i; wk.res[0] = rates;
-        failed |= uturn_pre(wk.arg, wk.res, wk.iw, wk.w, 0);
-        failed |= integrate(&wk, n_sub, zi, rates, next);
-        int finite = 1;
-        for (int k = 0; k < NZ; ++k) finite &= isfinite(next[k]) ? 1 : 0;
-        if (finite) {
-          failed |= outcome(&wk, zi, next, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
-        } else {
-          failed |= outcome(&wk, zi, zi, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
-          code[i] = DIVERGED; frac[i] = 1.0;
-        }
-      }
+      for (long i = 0; i < n; ++i)
+        failed |= control_one(&wk, n_sub, z + i * NZ, action + 2 * i, zout + i * NZ, obs + i * NOBS, code + i,
+                              frac + i);
       work_free(&wk);
     }
   }
@@ -161,7 +171,7 @@ int uturn_control(long n, int n_sub, const double* z, const double* action, doub
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, Any] = {}
-_SOURCE_VERSION = "6"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
+_SOURCE_VERSION = "7"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
 
 
 def cache_dir() -> Path:
@@ -263,6 +273,17 @@ class Integrator:
                 warnings.warn(f"uturn_env: C backend unavailable ({err}); using the slower numpy backend",
                               RuntimeWarning, stacklevel=2)
         self.backend = "c" if self._lib is not None else "numpy"
+        self._addresses: dict[int, tuple[np.ndarray, int]] = {}
+
+    def _address(self, array: np.ndarray) -> int:
+        """Data pointer of an array; cached per array object (``ndarray.ctypes`` costs microseconds per access)."""
+        entry = self._addresses.get(id(array))
+        if entry is None or entry[0] is not array:
+            if len(self._addresses) > 64:
+                self._addresses.clear()
+            entry = (array, array.ctypes.data)
+            self._addresses[id(array)] = entry
+        return entry[1]
 
     def step(self, z: np.ndarray, rates: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """z: (N, 16) float64 C-contiguous, rates: (N, 2) [rad/s, m/s]; returns z after dt, shape (N, 16)."""
@@ -288,8 +309,9 @@ class Integrator:
         z_out (N, 16), obs (N, 27) float64, code (N,) float64 termination codes, frac (N,) finish fractions.
         All arrays float64 and C-contiguous."""
         if self._lib is not None:
-            failed = self._lib.uturn_control(z.shape[0], self.substeps, z.ctypes.data, actions.ctypes.data,
-                                             z_out.ctypes.data, obs.ctypes.data, code.ctypes.data, frac.ctypes.data)
+            addr = self._address
+            failed = self._lib.uturn_control(z.shape[0], self.substeps, addr(z), addr(actions), addr(z_out),
+                                             addr(obs), addr(code), addr(frac))
             if failed:  # pragma: no cover
                 raise RuntimeError("the compiled model reported an evaluation failure")
             return
