@@ -26,8 +26,8 @@ class TrainConfig:
     tyre: int = 4
     layout: str = "awd"
     seed: int = 0
-    timesteps: int = 60000
-    n_envs: int = 1
+    timesteps: int = 80000
+    n_envs: int = 4
     learning_rate: float = 7e-4
     buffer_size: int = 300000
     batch_size: int = 256
@@ -35,7 +35,7 @@ class TrainConfig:
     tau: float = 0.01
     learning_starts: int = 2000
     train_freq: int = 1
-    gradient_steps: int = 1
+    gradient_steps: int = 2
     net_arch: list[int] = field(default_factory=lambda: [128, 128])
     ent_coef: str | float = "auto_0.1"
     target_entropy: float = -2.0

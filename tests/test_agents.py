@@ -70,8 +70,8 @@ def test_train_bad_arguments(tmp_path):
 def test_config_resolution():
     config = resolve(4, "AWD", {"seed": 3, "timesteps": None})
     assert config.layout == "awd" and config.seed == 3
-    assert config.timesteps == 80000  # the tyre 4 blocks of agents/sac.toml
-    assert resolve(1, "awd").timesteps == 60000
+    assert config.timesteps == 100000  # the tyre 4 AWD block of agents/sac.toml
+    assert resolve(1, "awd").timesteps == 80000 and resolve(1, "awd").n_envs == 4
     with pytest.raises(ValueError, match="unknown hyperparameter"):
         resolve(1, "awd", {"learning_rat": 1.0})
 
