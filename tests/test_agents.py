@@ -37,10 +37,10 @@ def test_train_smoke_and_resume(tmp_path):
     assert driver(obs).shape == (2,)
     again = run_train(*common, "--timesteps", "300")
     assert again.returncode == 2 and "--resume" in again.stderr
-    resumed = run_train(*common, "--timesteps", "450", "--resume")
+    resumed = run_train(*common, "--timesteps", "500", "--resume")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "resuming" in resumed.stdout and "at 300 steps" in resumed.stdout
-    assert json.loads((out / "checkpoints" / "state.json").read_text())["timesteps"] == 450
+    assert json.loads((out / "checkpoints" / "state.json").read_text())["timesteps"] == 500
     rows = (out / "eval.csv").read_text().splitlines()
     assert len(rows) >= 4 and rows[0].startswith("time,")
     # transfer: a new cell starts from this run's weights (no gradient step before learning_starts)

@@ -184,6 +184,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         self._z = np.zeros((1, N_SIM))
         self._next = np.zeros((1, N_SIM))
         self._action = np.zeros((1, 2))
+        self._action_row = self._action[0]
         self._obs = np.zeros((1, episode.OBSERVATION_SIZE))
         self._code, self._frac = np.zeros(1), np.zeros(1)
         self.time = 0.0
@@ -215,7 +216,8 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._observation(), self._info()
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
-        self._action[0] = check_action(action)
+        act = self._action_row
+        act[0], act[1] = check_action(action)
         before_ss = self._z[0, SS]
         self.integrator.control(self._z, self._action, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
