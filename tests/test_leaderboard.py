@@ -15,10 +15,12 @@ from eval import leaderboard
 from eval.drivers import DriverSource, DriverSpecError, discover_runs, plugin_source, resolve_sources
 from uturn_env.ocp import optimum_path
 
-CELL = (4, "awd")
-CELL_ARG = "4-awd"
-#: [%] |gap to the OCP| of the optimum replayed open loop through the env's own integrator (ReplayDriver). Measured
-#: on tyre 4 AWD (converged optimum 7.7231 s) on a widened road: the replay finishes in 7.7189 s, -0.055 %.
+#: Gravel FWD: one of the cells whose optimum, replayed open loop, stays on the road (results/replay.md: in most
+#: cells the replay drifts a few cm past the edge that the optimum touches and ends off the road).
+CELL = (4, "fwd")
+CELL_ARG = "4-fwd"
+#: [%] |gap to the OCP| of the optimum replayed open loop through the env's own integrator (ReplayDriver). Measured:
+#: gravel FWD +0.02 % (8.375 s vs 8.373 s); gravel AWD on a road widened to 12 m -0.055 %.
 REPLAY_TOLERANCE_PCT = 0.2
 
 BAD_PLUGIN = "tests_lb_plugins:hard_left_brake"
@@ -73,8 +75,8 @@ def test_outputs_are_written_and_parse(board) -> None:
         assert (int(record["tyre"]), record["layout"]) == CELL
         float(record["time_s"]), float(record["random_finish_rate"])  # numbers (NaN allowed)
     text = (out / "leaderboard.md").read_text()
-    assert "| driver |" in text and "Tyre 4 (gravel), AWD" in text and "| reference |" in text
-    assert (out / "leaderboard" / "cell_tyre4_awd.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| driver |" in text and "Tyre 4 (gravel), FWD" in text and "| reference |" in text
+    assert (out / "leaderboard" / "cell_tyre4_fwd.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*")), "temporary files left behind"
 
 

@@ -74,3 +74,4 @@ class PathFollower:
         a_steer = (steer_target - steer) / (lim.max_steer_rate * dt)
         a_torque = (torque_target - torque) / (lim.max_torque_rate * dt)
         return np.clip(np.array([a_steer, a_torque], dtype=np.float32), -1.0, 1.0)
+

@@ -236,6 +236,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         reward_progress = self.progress_weight * (min(self._z[0, SS], length) - min(before_ss, length)) / \
             self.reference_speed
         reward_penalty = -self.crash_penalty if code > episode.FINISHED else 0.0
+        reward_progress = float(reward_progress)
         reward = reward_time + reward_progress + reward_penalty
 
         if self.render_mode is not None:
