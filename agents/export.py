@@ -1,0 +1,68 @@
+"""Ship a trained run as a pre-trained driver: ``python -m agents.export runs/tyre4_awd [--which best]``.
+
+Copies what inference needs into ``models/tyre<T>_<layout>/``: the policy weights (policy.pt), the resolved config
+(config.json), the deterministic evaluation the policy was kept for (result.json), the learning curve (eval.csv)
+and meta.json with the exact command, budget and provenance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from . import MODELS
+from .config import load_config, write_atomic
+
+
+def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
+    run_dir = Path(run_dir)
+    source = run_dir / which
+    if not (source / "policy.pt").exists():
+        raise FileNotFoundError(f"no {which}/policy.pt in {run_dir}")
+    config = load_config(source / "config.json")
+    history = list(csv.DictReader((run_dir / "eval.csv").open())) if (run_dir / "eval.csv").exists() else []
+    state = json.loads((run_dir / "checkpoints" / "state.json").read_text())
+    target = models / f"tyre{config.tyre}_{config.layout}"
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("policy.pt", "config.json", "result.json"):
+        shutil.copyfile(source / name, target / name)
+    if history:
+        shutil.copyfile(run_dir / "eval.csv", target / "eval.csv")
+    command = (f"python train.py --tyre {config.tyre} --layout {config.layout} --seed {config.seed} "
+               f"--timesteps {config.timesteps} --n-envs {config.n_envs} --gradient-steps {config.gradient_steps}")
+    if config.init_from:
+        command += f" --init-from {config.init_from}"
+    meta = {
+        "command": command,
+        "trained_timesteps": state["timesteps"],
+        "budget_timesteps": config.timesteps,
+        "kept": which,
+        "kept_at_timesteps": json.loads((source / "result.json").read_text()).get("timesteps"),
+        "wall_seconds": float(history[-1]["wall_s"]) if history else None,
+        "init_from": config.init_from,
+        "machine": "2-core CPU, torch threads 1, two trainings in parallel",
+    }
+    write_atomic(target / "meta.json", json.dumps(meta, indent=2))
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (runs/<name>)")
+    parser.add_argument("--which", default="best", choices=("best", "final"), help="which policy to ship")
+    args = parser.parse_args(argv)
+    for run in args.runs:
+        try:
+            print(f"{run} -> {export(run, args.which)}")
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
