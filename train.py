@@ -26,6 +26,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--gradient-steps", type=int, help="gradient steps per batched env step (default: agents/sac.toml)")
+    p.add_argument("--target-entropy", type=float, help="SAC entropy target (default: agents/sac.toml)")
     p.add_argument("--eval-freq", type=int, help="env steps between deterministic evaluations")
     p.add_argument("--checkpoint-freq", type=int, help="env steps between checkpoints")
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
@@ -43,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = resolve(args.tyre, args.layout, {
             "timesteps": args.timesteps, "seed": args.seed, "n_envs": args.n_envs, "device": args.device,
-            "gradient_steps": args.gradient_steps,
+            "gradient_steps": args.gradient_steps, "target_entropy": args.target_entropy,
             "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads,
             "init_from": args.init_from})
     except ValueError as err:

@@ -33,7 +33,8 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
     if history:
         shutil.copyfile(run_dir / "eval.csv", target / "eval.csv")
     command = (f"python train.py --tyre {config.tyre} --layout {config.layout} --seed {config.seed} "
-               f"--timesteps {config.timesteps} --n-envs {config.n_envs} --gradient-steps {config.gradient_steps}")
+               f"--timesteps {config.timesteps} --n-envs {config.n_envs} --gradient-steps {config.gradient_steps} "
+               f"--target-entropy {config.target_entropy:g}")
     if config.init_from:
         command += f" --init-from {config.init_from}"
     meta = {
