@@ -51,12 +51,31 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
     return target
 
 
+def pick_per_cell(runs: list[Path], which: str = "best") -> list[Path]:
+    """Of several runs per cell, the one whose kept policy evaluated best (finish rate first, then time)."""
+    from .training import score
+
+    best: dict[tuple[int, str], tuple[float, Path]] = {}
+    for run in runs:
+        result_file = Path(run) / which / "result.json"
+        if not result_file.exists():
+            continue
+        config = load_config(Path(run) / which / "config.json")
+        value = score(json.loads(result_file.read_text()))
+        key = (config.tyre, config.layout)
+        if key not in best or value > best[key][0]:
+            best[key] = (value, Path(run))
+    return [run for _, run in sorted(best.values(), key=lambda item: str(item[1]))]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (runs/<name>)")
     parser.add_argument("--which", default="best", choices=("best", "final"), help="which policy to ship")
+    parser.add_argument("--pick", action="store_true", help="ship only the best run of each cell among the given ones")
     args = parser.parse_args(argv)
-    for run in args.runs:
+    runs = pick_per_cell(args.runs, args.which) if args.pick else args.runs
+    for run in runs:
         try:
             print(f"{run} -> {export(run, args.which)}")
         except (FileNotFoundError, ValueError) as err:

@@ -19,10 +19,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 
-from .dynamics import ALPHA, BETA, SN, SS, V
+from .dynamics import ALPHA, BETA, SN, SS, STEER, V
 from .params import Model
 from .road import Road
-from .simulate import STEER
 
 WIDTH_PX, HEIGHT_PX, DPI = 640, 480, 80  # frame size [px]
 MARGIN = 4.0  # [m] free space around the road in the view
