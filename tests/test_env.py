@@ -215,3 +215,14 @@ def test_custom_road_without_touching_physics():
     total, info, _ = drive(env, PathFollower(tyre=3))
     assert info["termination"] == "finished"
     assert total == pytest.approx(-info["manoeuvre_time"] + chicane.length / env.reference_speed, abs=1e-9)
+
+
+def test_make_without_prior_import():
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; env = gym.make('uturn_env:UTurn-v0', tyre=4, layout='awd'); "
+            "v = gym.make_vec('uturn_env:UTurn-v0', num_envs=2); print(type(env.unwrapped).__name__, type(v).__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["UTurnEnv", "UTurnVectorEnv"]
