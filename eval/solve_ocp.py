@@ -1,17 +1,23 @@
 """Solve the minimum-time OCP for one or all 12 cells, save the optima and write results/table4.md.
 
-    python -m eval.solve_ocp --all                 # the 12 cells along the warm-start chain of uturn_env.ocp.CHAIN
+    python -m eval.solve_ocp --all                 # the 12 cells, warm-started along uturn_env.ocp.WARM_FROM
     python -m eval.solve_ocp --tyre 4 --layout awd  # one cell (solved cold: coarse mesh, then the final mesh)
+    python -m eval.solve_ocp --mesh-check           # only the mesh-doubling check of the shipped optima
 
-Warm-start chain (``--all``): dry -> wet -> dirt -> gravel, AWD -> FWD -> RWD on each surface; every cell starts from
-the previous cell's optimum, the first cell (and any cell whose warm solve fails) from a coarse-mesh cold solve.
-Solutions go to uturn_env/data/optima/ (the shipped optima) unless --out names another folder.
+Warm-start tree (``--all``): dry AWD is solved cold (coarse mesh, then the final mesh); every other cell starts from
+the solved cell uturn_env.ocp.WARM_FROM names (through the coarse mesh), and falls back on a cold solve if that
+fails. One NLP build per mesh serves all cells (the cell's numbers are NLP parameters). Solutions go to
+uturn_env/data/optima/ (the shipped optima) unless --out names another folder.
+
+Mesh check (``--all`` and ``--mesh-check``): every optimum is re-solved on the doubled mesh, warm-started from it;
+the change of the manoeuvre time must stay below 0.1 %. Written as a section of results/table4.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -20,6 +26,67 @@ from uturn_env import ocp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LAYOUTS = ("awd", "fwd", "rwd")
+MESH_TOLERANCE = 1e-3  # [-] largest relative change of the manoeuvre time when the mesh is doubled
+MESH_SECTION = "## Mesh convergence"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def mesh_check(results: dict[tuple[int, str], ocp.OCPResult], verbose: bool = False
+               ) -> dict[tuple[int, str], ocp.OCPResult]:
+    """Each result re-solved on the doubled mesh (same degree), warm-started from it."""
+    fine = {}
+    for cell, r in sorted(results.items()):
+        fine[cell] = ocp.solve(*cell, mesh=2 * (len(r.mesh) - 1), degree=r.degree, transcription=r.transcription,
+                               warm_start=r, verbose=verbose)
+        change = fine[cell].manoeuvre_time / r.manoeuvre_time - 1
+        print(f"mesh check {cell[0]}{cell[1]}: {r.manoeuvre_time:.5f} -> {fine[cell].manoeuvre_time:.5f} s "
+              f"({100 * change:+.4f} %, {fine[cell].status}, {fine[cell].wall_time:.1f} s)", flush=True)
+    return fine
+
+
+def mesh_markdown(results: dict[tuple[int, str], ocp.OCPResult], fine: dict[tuple[int, str], ocp.OCPResult]) -> str:
+    """The mesh-doubling section of results/table4.md."""
+    meshes = sorted({len(r.mesh) - 1 for r in results.values()})
+    passed = [cell for cell in fine if fine[cell].success
+              and abs(fine[cell].manoeuvre_time / results[cell].manoeuvre_time - 1) < MESH_TOLERANCE]
+    worst = max(abs(fine[c].manoeuvre_time / results[c].manoeuvre_time - 1) for c in fine)
+    lines = [MESH_SECTION, "",
+             f"Each optimum above (mesh {', '.join(map(str, meshes))} intervals) re-solved on the doubled mesh, same "
+             "degree, warm-started from it. Criterion: the manoeuvre time changes by less than "
+             f"{100 * MESH_TOLERANCE:.1f} %. Result: {len(passed)} of {len(fine)} cells pass; largest change "
+             f"{100 * worst:.4f} %.", "",
+             "| tyre | layout | intervals | time [s] | doubled | time doubled [s] | change [%] | status doubled "
+             "| < 0.1 % |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for cell in sorted(fine):
+        r, f = results[cell], fine[cell]
+        change = f.manoeuvre_time / r.manoeuvre_time - 1
+        lines.append(f"| {cell[0]} | {cell[1]} | {len(r.mesh) - 1} | {r.manoeuvre_time:.5f} | {len(f.mesh) - 1} | "
+                     f"{f.manoeuvre_time:.5f} | {100 * change:+.4f} | {f.status} | "
+                     f"{'yes' if cell in passed else 'NO'} |")
+    return "\n".join(lines) + "\n"
+
+
+def with_mesh_section(table: str, section: str) -> str:
+    """``table`` with its mesh-convergence section replaced by (or extended with) ``section``."""
+    head = table.split(MESH_SECTION)[0].rstrip("\n")
+    return head + "\n\n" + section
 
 
 def table4_markdown(results: dict[tuple[int, str], ocp.OCPResult], mesh: object, degree: int) -> str:
@@ -55,13 +122,25 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tyre", type=int, choices=(1, 2, 3, 4), help="surface (Table 1)")
     parser.add_argument("--layout", choices=LAYOUTS, help="drivetrain")
-    parser.add_argument("--all", action="store_true", help="all 12 cells along the warm-start chain")
+    parser.add_argument("--all", action="store_true", help="all 12 cells along the warm-start tree")
+    parser.add_argument("--mesh-check", action="store_true",
+                        help="only re-solve the shipped optima on the doubled mesh and update the table's section")
+    parser.add_argument("--no-mesh-check", action="store_true", help="with --all: skip the doubled-mesh check")
     parser.add_argument("--mesh", type=int, default=60, help="number of mesh intervals")
     parser.add_argument("--degree", type=int, default=3, help="collocation degree")
     parser.add_argument("--out", type=Path, default=None, help="folder for the .npz files (default: shipped optima)")
     parser.add_argument("--table", type=Path, default=ROOT / "results" / "table4.md", help="markdown table to write")
     parser.add_argument("--verbose", action="store_true", help="print IPOPT's iterations")
     args = parser.parse_args(argv)
+    if args.mesh_check:
+        if args.all or args.tyre is not None or args.layout is not None:
+            parser.error("--mesh-check goes alone")
+        shipped = {cell: ocp.load_optimum(*cell) for cell in ocp.CHAIN}
+        fine = mesh_check(shipped, args.verbose)
+        old = args.table.read_text() if args.table.is_file() else table4_markdown(shipped, "see below", 3)
+        write_atomic(args.table, with_mesh_section(old, mesh_markdown(shipped, fine)))
+        print(f"wrote {args.table}")
+        return
     if args.all == (args.tyre is not None or args.layout is not None):
         parser.error("give either --all or both --tyre and --layout")
     if not args.all and (args.tyre is None or args.layout is None):
@@ -78,8 +157,10 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.all:
         results = ocp.solve_all(on_result=report, **kwargs)
-        args.table.parent.mkdir(parents=True, exist_ok=True)
-        args.table.write_text(table4_markdown(results, args.mesh, args.degree))
+        table = table4_markdown(results, args.mesh, args.degree)
+        if not args.no_mesh_check:
+            table = with_mesh_section(table, mesh_markdown(results, mesh_check(results, args.verbose)))
+        write_atomic(args.table, table)
         print(f"wrote {args.table}")
         failed = [cell for cell, r in results.items() if not r.success]
         if failed:

@@ -32,6 +32,34 @@ def test_coarse_solve_matches_measurement_and_paper(coarse: ocp.OCPResult) -> No
     assert np.all(np.diff(coarse.t) > 0) and np.all(np.diff(coarse.ss) > 0)
 
 
+def test_parametric_equations_equal_the_numeric_ones() -> None:
+    """The NLP's stand-in model (cell numbers as symbols) evaluates uturn_env.dynamics to the same numbers."""
+    import casadi as ca
+
+    from uturn_env.backend import CasadiOps
+    from uturn_env.dynamics import derivatives
+    from uturn_env.params import GUARDS, Vehicle, make_model
+
+    model = make_model(3, "fwd", Vehicle(mass=1400.0, cg_height=0.55))
+    p = ca.SX.sym("p", len(ocp.PARAMETER_NAMES))
+    x = ca.SX.sym("x", 14)
+    stand_in = ocp._symbolic_model(p, model.limits, GUARDS)
+    f = ca.Function("f", [x, p], [ca.vertcat(*derivatives([x[i] for i in range(14)], (0.1, 0.2), stand_in, 0.1,
+                                                            CasadiOps()))])
+    state = [15.0, 0.1, 0.5, 55.0, 56.0, 0.2, 0.3, 0.05, 0.1, 0.4, 0.6, 10.0, 0.5, 0.05]
+    numeric = derivatives(state, (0.1, 0.2), model, 0.1)
+    np.testing.assert_allclose(np.asarray(f(state, ocp.parameter_values(model))).ravel(), numeric, rtol=1e-12)
+
+
+def test_one_build_serves_every_cell(coarse: ocp.OCPResult) -> None:
+    builds = ocp.cache_info()
+    other = ocp.solve(2, "rwd", mesh=30, degree=2)  # same structure as the fixture: no new build
+    assert ocp.cache_info() == builds
+    assert other.success, other.status
+    assert abs(other.manoeuvre_time - coarse.manoeuvre_time) > 0.1  # a different cell, not the fixture's numbers
+    assert other.manoeuvre_time == pytest.approx(ocp.PAPER_TABLE4[(2, "rwd")][0], rel=0.03)
+
+
 def test_shipped_optima_reproduce_table4() -> None:
     for tyre in (1, 2, 3, 4):
         times = []

@@ -30,9 +30,11 @@ import math
 import os
 import tempfile
 import time as _time
-from dataclasses import dataclass, field, replace
+from collections import OrderedDict
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -266,18 +268,18 @@ def collocation_coefficients(degree: int, transcription: str) -> tuple[np.ndarra
 
 
 # ------------------------------------------------------------------------------------------------------- scaling
-def _scales(model: Model) -> np.ndarray:
+def _scales(limits: DriverLimits) -> np.ndarray:
     """Typical magnitude of each OCP variable: the NLP works on x / scale, all O(1)."""
     s = np.ones(N_OCP)
     typical = {V: 20.0, BETA: 0.5, OMEGA: 1.0, OMEGA_R: 70.0, OMEGA_F: 70.0, F_R: 0.5, F_F: 0.5, S_R: 0.5, S_F: 0.5,
                N_R: 0.5, N_F: 0.5, SN: 5.0, ALPHA: 1.0}
     for j, i in enumerate(VEHICLE_STATES):
         s[j] = typical[i]
-    s[I_STEER], s[I_TORQUE], s[I_TIME] = model.limits.max_steer, 0.3, 10.0
+    s[I_STEER], s[I_TORQUE], s[I_TIME] = limits.max_steer, 0.3, 10.0
     return s
 
 
-def _bounds(model: Model) -> tuple[np.ndarray, np.ndarray]:
+def _bounds(lim: DriverLimits) -> tuple[np.ndarray, np.ndarray]:
     """Simple bounds of the OCP variables (SI): the driver magnitude limits, plus generous physical boxes."""
     lo, hi = np.full(N_OCP, -np.inf), np.full(N_OCP, np.inf)
     box = {V: (1.0, 80.0), BETA: (-1.4, 1.4), OMEGA: (-5.0, 5.0), OMEGA_R: (0.0, 600.0), OMEGA_F: (0.0, 600.0),
@@ -285,7 +287,6 @@ def _bounds(model: Model) -> tuple[np.ndarray, np.ndarray]:
     for j, i in enumerate(VEHICLE_STATES):
         if i in box:
             lo[j], hi[j] = box[i]
-    lim = model.limits
     lo[I_STEER], hi[I_STEER] = -lim.max_steer, lim.max_steer  # (30)
     lo[I_TORQUE], hi[I_TORQUE] = lim.min_torque, lim.max_torque
     lo[I_TIME] = 0.0
@@ -330,6 +331,201 @@ def friction_guess(model: Model, road: Road, ss: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------- solve
+#: The numbers of a cell that enter the NLP as parameters (``p`` of nlpsol), so that one built solver serves every
+#: tyre, layout and vehicle: the Pacejka coefficients, the drive split kt, then every field of :class:`Vehicle`.
+VEHICLE_FIELDS = tuple(f.name for f in fields(Vehicle))
+PARAMETER_NAMES = ("B", "C", "D", "E", "drive_split") + VEHICLE_FIELDS
+#: How many built solvers :func:`solve` keeps (least recently used dropped first); see :func:`clear_cache`.
+CACHE_SIZE = 8
+
+
+@dataclass(frozen=True)
+class _Transcription:
+    """A built NLP and what is needed to fill it for one cell: reused by every :func:`solve` with the same key."""
+
+    solver: Any  # casadi.Function (nlpsol), parameters p = PARAMETER_NAMES values
+    edges: np.ndarray  # [m] (N + 1,) mesh
+    lbx: np.ndarray  # scaled simple bounds; the start block (the first N_OCP entries) is set per cell
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    scale: np.ndarray  # (N_OCP,) variable scales
+    rate_scale: np.ndarray  # (2,) rate scales
+    state_index: np.ndarray  # (S, N_OCP) positions in w of each state block
+    state_ss: np.ndarray  # [m] (S,) ss of each state block
+    keep: np.ndarray  # (P,) state blocks that are solution points (no duplicate Radau end point), sorted by ss
+    u_index: np.ndarray  # (N, 2) positions in w of each interval's rates
+    build_time: float  # [s]
+
+
+_CACHE: OrderedDict[Any, _Transcription] = OrderedDict()
+
+
+def clear_cache() -> None:
+    """Forget the built solvers kept by :func:`solve`."""
+    _CACHE.clear()
+
+
+def cache_info() -> int:
+    """How many built solvers :func:`solve` holds now."""
+    return len(_CACHE)
+
+
+def parameter_values(model: Model) -> np.ndarray:
+    """The NLP parameter vector (PARAMETER_NAMES order) of a cell."""
+    tyre, veh = model.tyre, model.vehicle
+    return np.array([tyre.B, tyre.C, tyre.D, tyre.E, model.layout.drive_split]
+                    + [getattr(veh, name) for name in VEHICLE_FIELDS], dtype=float)
+
+
+def _symbolic_model(p: Any, limits: DriverLimits, guards: Any) -> Any:
+    """A stand-in for :class:`Model` whose tyre, layout and vehicle numbers are the symbols ``p``, for
+    :func:`uturn_env.dynamics.derivatives` (which only reads attributes). The Vehicle properties (weight, wheelbase,
+    static loads) are evaluated on the symbols by their own definitions."""
+    values = dict(zip(PARAMETER_NAMES, [p[i] for i in range(len(PARAMETER_NAMES))]))
+    vehicle = SimpleNamespace(**{name: values[name] for name in VEHICLE_FIELDS})
+    for name, attr in vars(Vehicle).items():
+        if isinstance(attr, property):
+            setattr(vehicle, name, attr.fget(vehicle))
+    tyre = SimpleNamespace(B=values["B"], C=values["C"], D=values["D"], E=values["E"], name="parametric")
+    layout = SimpleNamespace(name="parametric", drive_split=values["drive_split"])
+    return SimpleNamespace(tyre=tyre, layout=layout, vehicle=vehicle, limits=limits, guards=guards)
+
+
+def _build(road: Road, limits: DriverLimits, guards: Any, edges: np.ndarray, degree: int, transcription: str,
+           rate_penalty: float, options: dict[str, Any], verbose: bool) -> _Transcription:
+    """Transcribe the OCP (module docstring) with the cell's numbers as parameters and build the IPOPT solver."""
+    import casadi as ca
+
+    started = _time.perf_counter()
+    n_int = len(edges) - 1
+    widths = np.diff(edges)
+    curvatures = road.curvature(0.5 * (edges[:-1] + edges[1:]), NUMPY)
+    tau, c_mat, d_vec = collocation_coefficients(degree, transcription)
+    scale = _scales(limits)
+    rate_scale = np.array([limits.max_steer_rate, limits.max_torque_rate])
+    ops = CasadiOps()
+
+    # ---- one interval's equations on scaled variables, the cell's numbers as parameters
+    params = ca.SX.sym("p", len(PARAMETER_NAMES))
+    model = _symbolic_model(params, limits, guards)
+    veh = model.vehicle
+    xs = ca.SX.sym("x", N_OCP)
+    us = ca.SX.sym("u", 2)
+    ks = ca.SX.sym("K")
+    x_si, u_si = xs * scale, us * rate_scale
+
+    # ---- objective and dynamics: dx/dss = (dx/dt) / (dss/dt), from the one implementation of the equations
+    x14: list[Any] = [0.0] * N_STATES
+    for j, i in enumerate(VEHICLE_STATES):
+        x14[i] = x_si[j]
+    dxdt = derivatives(x14, (x_si[I_STEER], x_si[I_TORQUE]), model, ks, ops)
+    ss_rate = dxdt[SS]  # [m/s] dss/dt
+    dxdss = ca.vertcat(*[dxdt[i] for i in VEHICLE_STATES], u_si[0], u_si[1], 1.0) / ss_rate
+    rhs = ca.Function("rhs", [xs, us, ks, params], [dxdss / scale])
+
+    # ---- path constraints: power (33), rear and front axle on the road (34, 35), moving forward along the road
+    spin = driven_spin(x_si[I_TORQUE], x14[OMEGA_R], x14[OMEGA_F], model, ops)
+    power = x_si[I_TORQUE] * spin * veh.weight / veh.max_power
+    sin_a = ca.sin(x14[ALPHA])
+    rear, front = x14[SN] - veh.cg_to_rear * sin_a, x14[SN] + veh.cg_to_front * sin_a
+    path = ca.Function("path", [xs, ks, params], [ca.vertcat(power, rear, front, ss_rate)])
+    path_lo = [-np.inf, -road.right_width, -road.right_width, 0.5]
+    path_hi = [1.0, road.left_width, road.left_width, np.inf]
+
+    w, w_lo, w_hi = [], [], []  # decision variables and their bounds
+    state_blocks: list[int] = []
+    state_ss: list[float] = []
+    u_blocks: list[int] = []
+    duplicates: set[int] = set()
+    g, g_lo, g_hi = [], [], []
+    x_lo, x_hi = _bounds(limits)
+    x_lo, x_hi = x_lo / scale, x_hi / scale
+
+    def new_state(name: str, ss_point: float, lo: np.ndarray = x_lo, hi: np.ndarray = x_hi) -> Any:
+        var = ca.SX.sym(name, N_OCP)
+        state_blocks.append(len(w))
+        state_ss.append(ss_point)
+        w.append(var)
+        w_lo.append(lo)
+        w_hi.append(hi)
+        return var
+
+    # ---- boundary conditions at the start (Table 3): fixed per cell through lbx = ubx (see solve)
+    x_k = new_state("x0", 0.0)
+    for k in range(n_int):
+        u_k = ca.SX.sym(f"u{k}", 2)
+        u_blocks.append(len(w))
+        w.append(u_k)
+        w_lo.append(-np.ones(2))  # (31, 32) rate limits
+        w_hi.append(np.ones(2))
+        g.append(path(x_k, curvatures[k], params))
+        g_lo.append(path_lo)
+        g_hi.append(path_hi)
+        points = [x_k] + [new_state(f"x{k}_{r}", edges[k] + tau[r] * widths[k]) for r in range(1, degree + 1)]
+        if tau[-1] == 1.0:  # Radau: the last collocation point is the next mesh node again
+            duplicates.add(len(state_blocks) - 1)
+        for r in range(1, degree + 1):
+            slope = sum(c_mat[q, r] * points[q] for q in range(degree + 1))
+            g.append(slope - widths[k] * rhs(points[r], u_k, curvatures[k], params))
+            g_lo.append(np.zeros(N_OCP))
+            g_hi.append(np.zeros(N_OCP))
+            g.append(path(points[r], curvatures[k], params))
+            g_lo.append(path_lo)
+            g_hi.append(path_hi)
+        x_end = sum(d_vec[q] * points[q] for q in range(degree + 1))
+        if k == n_int - 1:  # ---- boundary conditions at the finish (Table 3): beta = Omega = alpha = 0
+            fin_lo, fin_hi = x_lo.copy(), x_hi.copy()
+            for i in (BETA, OMEGA, ALPHA):
+                fin_lo[VEHICLE_STATES.index(i)] = fin_hi[VEHICLE_STATES.index(i)] = 0.0
+            x_k = new_state("xN", edges[-1], fin_lo, fin_hi)
+        else:
+            x_k = new_state(f"x{k + 1}", edges[k + 1])
+        g.append(x_k - x_end)
+        g_lo.append(np.zeros(N_OCP))
+        g_hi.append(np.zeros(N_OCP))
+    g.append(path(x_k, curvatures[-1], params))
+    g_lo.append(path_lo)
+    g_hi.append(path_hi)
+
+    objective = w[-1][I_TIME]  # t at ss = L, scaled (29)
+    if rate_penalty > 0:  # optional regularisation: rate_penalty * sum over intervals of |u / u_max|^2 * width
+        objective = objective + rate_penalty * sum(widths[k] * ca.sumsqr(w[i]) for k, i in enumerate(u_blocks))
+    nlp = {"x": ca.vertcat(*w), "p": params, "f": objective, "g": ca.vertcat(*g)}
+    solver = ca.nlpsol("uturn_ocp", "ipopt", nlp, {"expand": True, "print_time": verbose, "ipopt": options})
+
+    offsets = np.cumsum([0] + [int(v.numel()) for v in w])
+    state_index = np.array([np.arange(offsets[i], offsets[i + 1]) for i in state_blocks])
+    u_index = np.array([np.arange(offsets[i], offsets[i + 1]) for i in u_blocks])
+    ss_all = np.array(state_ss)
+    keep = np.array([i for i in range(len(state_blocks)) if i not in duplicates])
+    keep = keep[np.argsort(ss_all[keep], kind="stable")]
+    build_time = _time.perf_counter() - started
+    if verbose:
+        print(f"NLP built in {build_time:.2f} s")
+    return _Transcription(
+        solver=solver, edges=edges, lbx=np.concatenate(w_lo), ubx=np.concatenate(w_hi), lbg=np.concatenate(g_lo),
+        ubg=np.concatenate(g_hi), scale=scale, rate_scale=rate_scale, state_index=state_index, state_ss=ss_all,
+        keep=keep, u_index=u_index, build_time=build_time)
+
+
+def _transcription(road: Road, limits: DriverLimits, guards: Any, edges: np.ndarray, degree: int,
+                   transcription: str, rate_penalty: float, options: dict[str, Any],
+                   verbose: bool) -> _Transcription:
+    """The cached build for this structure, or a new one (kept, least recently used dropped beyond CACHE_SIZE)."""
+    key = (road, limits, guards, tuple(edges.tolist()), degree, transcription, rate_penalty,
+           tuple(sorted((name, repr(value)) for name, value in options.items())))
+    built = _CACHE.get(key)
+    if built is not None:
+        _CACHE.move_to_end(key)
+        return built
+    built = _build(road, limits, guards, edges, degree, transcription, rate_penalty, options, verbose)
+    _CACHE[key] = built
+    while len(_CACHE) > max(CACHE_SIZE, 1):
+        _CACHE.popitem(last=False)
+    return built
+
+
 def solve(
     tyre: TyreLike,
     layout: LayoutLike,
@@ -348,6 +544,11 @@ def solve(
 ) -> OCPResult:
     """Minimum-time solution of one cell.
 
+    The NLP is built once per structure (road, driver limits, mesh, degree, transcription, torque_switch_width,
+    rate_penalty, IPOPT options) and kept (:data:`CACHE_SIZE` builds, :func:`clear_cache`): the tyre, the layout
+    and the vehicle enter it as parameters (:data:`PARAMETER_NAMES`), so the 12 cells share one build. The
+    returned ``wall_time`` counts the build only for the call that made it.
+
     Args:
         tyre, layout, vehicle, limits: the cell (see :func:`uturn_env.params.make_model`).
         road: the road (the U-turn by default).
@@ -364,8 +565,6 @@ def solve(
         ipopt_options: IPOPT options overriding the defaults (names without the "ipopt." prefix).
         verbose: print IPOPT's iterations.
     """
-    import casadi as ca
-
     model = make_model(tyre, layout, vehicle, limits)
     if isinstance(torque_switch_width, bool) or not isinstance(torque_switch_width, (int, float)) or not (
             math.isfinite(torque_switch_width) and torque_switch_width >= 0):
@@ -378,156 +577,63 @@ def solve(
         raise ValueError(f"degree must be an int in 1..9, got {degree!r}")
     if transcription not in TRANSCRIPTIONS:
         raise ValueError(f"unknown transcription {transcription!r}: allowed are {', '.join(TRANSCRIPTIONS)}")
+    if isinstance(rate_penalty, bool) or not isinstance(rate_penalty, (int, float)) or not (
+            math.isfinite(rate_penalty) and rate_penalty >= 0):
+        raise ValueError(f"rate_penalty must be a finite number >= 0, got {rate_penalty!r}")
     if warm_start is not None and not isinstance(warm_start, OCPResult):
         raise ValueError(f"warm_start must be an OCPResult or None, got {type(warm_start).__name__}")
     if ipopt_options is not None and not isinstance(ipopt_options, dict):
         raise ValueError(f"ipopt_options must be a dict, got {ipopt_options!r}")
     started = _time.perf_counter()
-    veh, lim = model.vehicle, model.limits
     edges = make_mesh(road, mesh)
-    n_int = len(edges) - 1
-    widths = np.diff(edges)
-    curvatures = road.curvature(0.5 * (edges[:-1] + edges[1:]), NUMPY)
-    tau, c_mat, d_vec = collocation_coefficients(degree, transcription)
-    scale = _scales(model)
-    rate_scale = np.array([lim.max_steer_rate, lim.max_torque_rate])
-    ops = CasadiOps()
+    options = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_iter": 15, "max_iter": 1000,
+               "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
+    if warm_start is not None:
+        options["mu_init"] = 1e-3
+    options.update(ipopt_options or {})
+    nlp = _transcription(road, model.limits, model.guards, edges, degree, transcription, float(rate_penalty),
+                         options, verbose)
+    scale, rate_scale = nlp.scale, nlp.rate_scale
 
-    # ---- variables: scaled states at each interval's start and collocation points, scaled rates per interval
-    xs = ca.SX.sym("x", N_OCP)
-    us = ca.SX.sym("u", 2)
-    ks = ca.SX.sym("K")
-    x_si, u_si = xs * scale, us * rate_scale
-
-    # ---- objective and dynamics: dx/dss = (dx/dt) / (dss/dt), from the one implementation of the equations
-    x14 = [0.0] * N_STATES
-    for j, i in enumerate(VEHICLE_STATES):
-        x14[i] = x_si[j]
-    dxdt = derivatives(x14, (x_si[I_STEER], x_si[I_TORQUE]), model, ks, ops)
-    ss_rate = dxdt[SS]  # [m/s] dss/dt
-    dxdss = ca.vertcat(*[dxdt[i] for i in VEHICLE_STATES], u_si[0], u_si[1], 1.0) / ss_rate
-    rhs = ca.Function("rhs", [xs, us, ks], [dxdss / scale])
-
-    # ---- path constraints: power (33), rear and front axle on the road (34, 35), moving forward along the road
-    spin = driven_spin(x_si[I_TORQUE], x14[OMEGA_R], x14[OMEGA_F], model, ops)
-    power = x_si[I_TORQUE] * spin * veh.weight / veh.max_power
-    sin_a = ca.sin(x14[ALPHA])
-    rear, front = x14[SN] - veh.cg_to_rear * sin_a, x14[SN] + veh.cg_to_front * sin_a
-    path = ca.Function("path", [xs, ks], [ca.vertcat(power, rear, front, ss_rate)])
-    path_lo = [-np.inf, -road.right_width, -road.right_width, 0.5]
-    path_hi = [1.0, road.left_width, road.left_width, np.inf]
-
-    w, w_lo, w_hi, w_ss = [], [], [], []  # decision variables, bounds, the ss of each state block
-    g, g_lo, g_hi = [], [], []
-    x_lo, x_hi = _bounds(model)
-    x_lo, x_hi = x_lo / scale, x_hi / scale
-    u_blocks: list[Any] = []
-    duplicates: set[int] = set()
-
-    def new_state(name: str, ss_point: float, lo: np.ndarray = x_lo, hi: np.ndarray = x_hi) -> Any:
-        var = ca.SX.sym(name, N_OCP)
-        w.append(var)
-        w_lo.append(lo)
-        w_hi.append(hi)
-        w_ss.append(ss_point)
-        return var
-
-    # ---- boundary conditions at the start (Table 3): trim at 55 km/h, delta = gamma_t = 0, t = 0
+    # ---- the cell's start state (Table 3): trim at 55 km/h, delta = gamma_t = 0, t = 0
     start = np.zeros(N_OCP)
     start[: N_OCP - 3] = np.asarray(trim_state(START_SPEED, model))[list(VEHICLE_STATES)]
     start_scaled = start / scale
-    x_k = new_state("x0", 0.0, start_scaled, start_scaled)
-    for k in range(n_int):
-        u_k = ca.SX.sym(f"u{k}", 2)
-        w.append(u_k)
-        w_lo.append(-np.ones(2))  # (31, 32) rate limits
-        w_hi.append(np.ones(2))
-        w_ss.append(np.nan)
-        u_blocks.append(len(w) - 1)
-        g.append(path(x_k, curvatures[k]))
-        g_lo.append(path_lo)
-        g_hi.append(path_hi)
-        points = [x_k] + [new_state(f"x{k}_{r}", edges[k] + tau[r] * widths[k]) for r in range(1, degree + 1)]
-        if tau[-1] == 1.0:  # Radau: the last collocation point is the next mesh node again
-            duplicates.add(len(w) - 1)
-        for r in range(1, degree + 1):
-            slope = sum(c_mat[q, r] * points[q] for q in range(degree + 1))
-            g.append(slope - widths[k] * rhs(points[r], u_k, curvatures[k]))
-            g_lo.append(np.zeros(N_OCP))
-            g_hi.append(np.zeros(N_OCP))
-            g.append(path(points[r], curvatures[k]))
-            g_lo.append(path_lo)
-            g_hi.append(path_hi)
-        x_end = sum(d_vec[q] * points[q] for q in range(degree + 1))
-        last = k == n_int - 1
-        if last:  # ---- boundary conditions at the finish (Table 3): beta = Omega = alpha = 0
-            fin_lo, fin_hi = x_lo.copy(), x_hi.copy()
-            for i in (BETA, OMEGA, ALPHA):
-                fin_lo[VEHICLE_STATES.index(i)] = fin_hi[VEHICLE_STATES.index(i)] = 0.0
-            x_k = new_state("xN", edges[-1], fin_lo, fin_hi)
-        else:
-            x_k = new_state(f"x{k + 1}", edges[k + 1])
-        g.append(x_k - x_end)
-        g_lo.append(np.zeros(N_OCP))
-        g_hi.append(np.zeros(N_OCP))
-    g.append(path(x_k, curvatures[-1]))
-    g_lo.append(path_lo)
-    g_hi.append(path_hi)
+    lbx, ubx = nlp.lbx.copy(), nlp.ubx.copy()
+    lbx[nlp.state_index[0]] = ubx[nlp.state_index[0]] = start_scaled
 
     # ---- initial guess
-    state_blocks = [i for i, s in enumerate(w_ss) if not np.isnan(s)]
-    ss_points = np.array([w_ss[i] for i in state_blocks])
+    ss_points = nlp.state_ss
     guess_si = warm_start.at_ss(ss_points) if warm_start is not None else friction_guess(model, road, ss_points)
-    w0 = [None] * len(w)
-    for i, row in zip(state_blocks, guess_si):
-        w0[i] = row / scale
+    x0 = np.zeros(lbx.size)
+    x0[nlp.state_index] = guess_si / scale
     mids = 0.5 * (edges[:-1] + edges[1:])
     if warm_start is not None:
         t_mid = np.interp(mids, warm_start.ss, warm_start.t)
         rates = warm_start.at_time(t_mid)
         u_guess = np.stack([rates["steer_rate"], rates["torque_rate"]], axis=1) / rate_scale
     else:
-        u_guess = np.zeros((n_int, 2))
-    for k, i in enumerate(u_blocks):
-        w0[i] = np.clip(u_guess[k], -1.0, 1.0)
-    w0[0] = start_scaled
-    w0[-1] = np.clip(w0[-1], w_lo[-1], w_hi[-1])
+        u_guess = np.zeros((len(edges) - 1, 2))
+    x0[nlp.u_index] = np.clip(u_guess, -1.0, 1.0)
+    x0[nlp.state_index[0]] = start_scaled
+    x0[nlp.state_index[-1]] = np.clip(x0[nlp.state_index[-1]], lbx[nlp.state_index[-1]], ubx[nlp.state_index[-1]])
 
     # ---- solve
-    w_all = ca.vertcat(*w)
-    objective = w[-1][I_TIME]  # t at ss = L, scaled (29)
-    if rate_penalty > 0:  # optional regularisation: rate_penalty * sum over intervals of |u / u_max|^2 * width
-        objective = objective + rate_penalty * sum(widths[k] * ca.sumsqr(w[i]) for k, i in enumerate(u_blocks))
-    nlp = {"x": w_all, "f": objective, "g": ca.vertcat(*g)}
-    options = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_iter": 15, "max_iter": 1000,
-               "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
-    if warm_start is not None:
-        options["mu_init"] = 1e-3
-    options.update(ipopt_options or {})
-    solver = ca.nlpsol("uturn_ocp", "ipopt", nlp, {"expand": True, "print_time": verbose,
-                                                   "ipopt": options})
-    if verbose:
-        print(f"NLP built in {_time.perf_counter() - started:.2f} s")
-    solution = solver(x0=np.concatenate(w0), lbx=np.concatenate(w_lo), ubx=np.concatenate(w_hi),
-                      lbg=np.concatenate(g_lo), ubg=np.concatenate(g_hi))
-    stats = solver.stats()
+    solution = nlp.solver(x0=x0, p=parameter_values(model), lbx=lbx, ubx=ubx, lbg=nlp.lbg, ubg=nlp.ubg)
+    stats = nlp.solver.stats()
     wall = _time.perf_counter() - started
 
     # ---- results: unscale, drop the duplicate Radau end points (equal to the next node), sort by ss
     w_opt = np.asarray(solution["x"]).ravel()
-    offsets = np.cumsum([0] + [int(v.numel()) for v in w])
-    blocks = [w_opt[offsets[i]:offsets[i + 1]] for i in range(len(w))]
-    keep = [i for i in state_blocks if i not in duplicates]
-    values = np.array([blocks[i] * scale for i in keep])
-    ss_keep = np.array([w_ss[i] for i in keep])
-    order = np.argsort(ss_keep, kind="stable")
-    values, ss_keep = values[order], ss_keep[order]
+    values = w_opt[nlp.state_index[nlp.keep]] * scale
+    ss_keep = nlp.state_ss[nlp.keep]
     states = np.zeros((len(ss_keep), N_STATES))
     for j, i in enumerate(VEHICLE_STATES):
         states[:, i] = values[:, j]
     states[:, SS] = ss_keep
-    u_opt = np.array([blocks[i] for i in u_blocks]) * rate_scale
+    u_opt = w_opt[nlp.u_index] * rate_scale
     status = str(stats.get("return_status", "unknown"))
+    lim = model.limits
     return OCPResult(
         tyre=_tyre_key(model.tyre), layout=model.layout.name, manoeuvre_time=float(values[-1, I_TIME]),
         exit_speed=float(values[-1, VEHICLE_STATES.index(V)]), status=status, success=status in SUCCESS_STATUSES,
@@ -549,20 +655,51 @@ def solve_cold(tyre: TyreLike, layout: LayoutLike, *, coarse_mesh: int | float =
     return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
 
 
-#: The warm-start chain of :func:`solve_all`: surfaces in order of falling grip, AWD -> FWD -> RWD on each.
+def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coarse_mesh: int | float = 30,
+               coarse_degree: int = 2, **kwargs: Any) -> OCPResult:
+    """Solve a cell from another cell's solution: first on the coarse mesh warm-started from it (IPOPT's default
+    mu_init), then on the requested mesh from that. Measured on this problem: a neighbour's fine optimum used
+    directly as the guess of the fine mesh often costs hundreds of iterations (dry AWD -> dry FWD: 520-690); through
+    the coarse mesh it costs ~60 coarse plus ~35 fine ones. The returned wall_time is the sum of both solves."""
+    final = {k: kwargs.pop(k) for k in ("mesh", "degree") if k in kwargs}
+    kwargs.pop("warm_start", None)
+    coarse_options = {"mu_init": 0.1, **(kwargs.pop("ipopt_options", None) or {})}
+    coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, warm_start=warm_start,
+                   ipopt_options=coarse_options, **kwargs)
+    if not coarse.success:
+        coarse = replace(warm_start, wall_time=coarse.wall_time)  # fall back on the neighbour itself
+    fine = solve(tyre, layout, warm_start=coarse, **final, **kwargs)
+    return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
+
+
+#: The order in which :func:`solve_all` solves the 12 cells: surfaces in order of falling grip, AWD -> FWD -> RWD.
 CHAIN = tuple((tyre, layout) for tyre in (1, 2, 3, 4) for layout in ("awd", "fwd", "rwd"))
+#: Which solved cell warm-starts which (a tree rooted at dry AWD, the one cold solve): AWD warms the other two
+#: layouts of its surface and the next surface's AWD, except dirt RWD, which starts from wet RWD (dirt FWD -> dirt RWD
+#: measured 450-550 fine iterations from every guess tried).
+WARM_FROM: dict[tuple[int, str], tuple[int, str]] = {
+    (1, "fwd"): (1, "awd"), (1, "rwd"): (1, "awd"),
+    (2, "awd"): (1, "awd"), (2, "fwd"): (2, "awd"), (2, "rwd"): (2, "awd"),
+    (3, "awd"): (2, "awd"), (3, "fwd"): (3, "awd"), (3, "rwd"): (2, "rwd"),
+    (4, "awd"): (3, "awd"), (4, "fwd"): (4, "awd"), (4, "rwd"): (4, "awd"),
+}
 
 
-def solve_all(cells: Any = CHAIN, *, on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
-    """Solve cells along a warm-start chain: each cell starts from the previous cell's solution; the first one, and
-    any cell whose warm solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called
-    after each cell; ``kwargs`` go to :func:`solve`."""
+def solve_all(cells: Any = CHAIN, *, warm_from: dict[tuple[int, str], tuple[int, str]] | None = None,
+              on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
+    """Solve cells in order, each warm-started (:func:`solve_warm`) from the solved cell ``warm_from`` names
+    (:data:`WARM_FROM` by default), or from the last cell solved when that one is not solved (yet); the first cell,
+    and any cell whose warm solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called
+    after each cell; ``kwargs`` go to :func:`solve`. One NLP build serves all cells (see :func:`solve`)."""
+    warm_from = WARM_FROM if warm_from is None else warm_from
     results: dict[tuple[int, str], OCPResult] = {}
     previous: OCPResult | None = None
     for tyre, layout in cells:
+        parent = results.get(warm_from.get((tyre, layout)))  # type: ignore[arg-type]
+        guess = parent if parent is not None and parent.success else previous
         result = None
-        if previous is not None:
-            result = solve(tyre, layout, warm_start=previous, **kwargs)
+        if guess is not None:
+            result = solve_warm(tyre, layout, guess, **kwargs)
         if result is None or not result.success:
             spent = result.wall_time if result is not None else 0.0
             result = solve_cold(tyre, layout, **kwargs)
@@ -624,7 +761,8 @@ class ReplayDriver:
 
 
 __all__ = [
-    "CHAIN", "PAPER_TABLE4", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "OCPResult", "ReplayDriver",
-    "collocation_coefficients", "friction_guess", "load", "load_optimum", "make_mesh", "optimum_path", "solve",
-    "solve_all", "solve_cold",
+    "CACHE_SIZE", "CHAIN", "PAPER_TABLE4", "PARAMETER_NAMES", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "WARM_FROM",
+    "OCPResult", "ReplayDriver", "cache_info", "clear_cache", "collocation_coefficients", "friction_guess", "load",
+    "load_optimum", "make_mesh", "optimum_path", "parameter_values", "solve", "solve_all", "solve_cold",
+    "solve_warm",
 ]

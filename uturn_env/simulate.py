@@ -180,7 +180,7 @@ def cache_dir() -> Path:
 
 
 def _model_key(model: Model, road: Road, dt: float, h: float) -> str:
-    text = repr((_SOURCE_VERSION, model, road, dt, h))
+    text = repr((_SOURCE_VERSION, model, road, dt, h, os.environ.get("UTURN_ENV_CFLAGS", "-O2")))
     # the dynamics source is part of the key, so an edited equation never meets a stale library
     for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py", "episode.py"):
         text += (Path(__file__).parent / module).read_text()
@@ -225,7 +225,8 @@ def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
         wrapper = _WRAPPER % {"nz": N_SIM, "nobs": N_OBS, "diverged": episode.DIVERGED}
         source.write_text(source.read_text() + wrapper)
         lib = Path(tmp) / "lib.so"
-        cmd = [compiler, "-O2", "-fPIC", "-shared", "-fopenmp", "-o", str(lib), str(source), "-lm"]
+        flags = os.environ.get("UTURN_ENV_CFLAGS", "-O2").split()
+        cmd = [compiler, *flags, "-fPIC", "-shared", "-fopenmp", "-o", str(lib), str(source), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:  # retry without OpenMP (e.g. clang without libomp)
             cmd.remove("-fopenmp")
