@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Second round: every cell continues from its first-round run (runs/tyre<T>_<layout>) in a new run folder
 # (runs/tyre<T>_<layout>_r2) with a lower entropy target (-4 instead of -2: less action noise, closer to the limit).
-# Usage: bash scripts/train_round2.sh [a|b|both]
+# Usage: [TIMESTEPS=40000] bash scripts/train_round2.sh [a|b|both]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
@@ -13,7 +13,7 @@ run() {  # tyre layout
     $PY train.py --tyre "$1" --layout "$2" --out "$out" --resume --no-progress
   else
     $PY train.py --tyre "$1" --layout "$2" --out "$out" --init-from "$src/checkpoints/model.zip" \
-      --timesteps "${TIMESTEPS:-60000}" --target-entropy -4 --no-progress
+      --timesteps "${TIMESTEPS:-40000}" --target-entropy -4 --no-progress
   fi
 }
 lane_a() { run 1 awd; run 1 fwd; run 1 rwd; run 2 awd; run 2 fwd; run 2 rwd; }
