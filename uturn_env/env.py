@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from . import episode
+from .backend import MATH
 from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SN, SS, V, trim_state
 from .params import DRIVER_LIMITS, DriverLimits, LayoutLike, Model, TyreLike, Vehicle, make_model
 from .road import U_TURN, Road
@@ -218,7 +219,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict]:
         act = self._action_row
         act[0], act[1] = check_action(action)
-        before_ss = self._z[0, SS]
+        before_ss = float(self._z[0, SS])
         self.integrator.control(self._z, self._action, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
         code, frac = int(self._code[0]), float(self._frac[0])
@@ -231,12 +232,9 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
                           "exit_drift": float(exit_values[BETA]), "exit_yaw_rate": float(exit_values[OMEGA]),
                           "exit_heading": float(exit_values[ALPHA])}
         self.time += elapsed
-        length = self.road.length
-        reward_time = -elapsed
-        reward_progress = self.progress_weight * (min(self._z[0, SS], length) - min(before_ss, length)) / \
-            self.reference_speed
-        reward_penalty = -self.crash_penalty if code > episode.FINISHED else 0.0
-        reward_progress = float(reward_progress)
+        reward_time, reward_progress, reward_penalty = episode.step_reward(
+            before_ss, float(self._z[0, SS]), code, frac, dt, self.road, self.progress_weight, self.reference_speed,
+            self.crash_penalty, MATH)
         reward = reward_time + reward_progress + reward_penalty
 
         if self.render_mode is not None:

@@ -1,8 +1,9 @@
 """Episode rules shared by :class:`~uturn_env.env.UTurnEnv` and :class:`~uturn_env.vector.UTurnVectorEnv`.
 
-Each function is written once against a backend (``MATH`` for one car as Python floats, ``NUMPY`` for arrays of N
-cars), so the single and the batched env apply literally the same rules: the rate-limited driver, the observation,
-the road boundaries (eqs. 34-35), the finish interpolation and the termination reasons.
+Each function is written once against a backend (CasADi for the compiled control step, ``NUMPY`` for arrays of N
+cars, ``MATH`` for one car as Python floats), so the single and the batched env apply literally the same rules: the
+rate-limited driver, the observation, the road boundaries (eqs. 34-35), the finish interpolation, the termination
+reasons and the reward.
 """
 
 from __future__ import annotations
@@ -123,6 +124,18 @@ def finish_fraction(ss_before: Any, ss_after: Any, finish: float, ops: Any) -> A
     """Fraction of the last step at which the car crossed the finish line (linear in ss), in [0, 1]."""
     gained = ops.fmax(ss_after - ss_before, 1e-12)
     return ops.fmin(ops.fmax((finish - ss_before) / gained, 0.0), 1.0)
+
+
+def step_reward(ss_before: Any, ss_after: Any, code: Any, frac: Any, dt: float, road: Road, progress_weight: float,
+                reference_speed: float, crash_penalty: float, ops: Any) -> tuple[Any, Any, Any]:
+    """The reward's parts of one step (UTurnEnv docstring, Rewards): time -frac dt, potential-based progress
+    w (min(ss', L) - min(ss, L)) / v_ref, and -crash_penalty on a failure termination."""
+    length = road.length
+    reward_time = -frac * dt
+    progress = ops.fmin(ss_after, length) - ops.fmin(ss_before, length)
+    reward_progress = progress_weight * progress / reference_speed
+    reward_penalty = ops.if_else(code > FINISHED, -crash_penalty, 0.0)
+    return reward_time, reward_progress, reward_penalty
 
 
 def control_rates(z: Sequence[Any], action: Sequence[Any], model: Model, dt: float, ops: Any) -> list[Any]:

@@ -16,6 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import episode
+from .backend import NUMPY
 from .dynamics import ALPHA, BETA, N_SIM, N_STATES, OMEGA, SS, STEER, TORQUE, V, trim_state
 from .env import UTurnEnv, start_conditions
 
@@ -113,12 +114,10 @@ class UTurnVectorEnv(VectorEnv):
         elapsed = frac * self.control_period
         self.time += elapsed
         self.steps += 1
-        length = self.road.length
-        progress = np.minimum(z[:, SS], length) - np.minimum(before[:, SS], length)
-        reward_time = -elapsed
-        reward_progress = self._template.progress_weight * progress / self._template.reference_speed
-        crashed = code > episode.FINISHED
-        reward_penalty = np.where(crashed, -self._template.crash_penalty, 0.0)
+        tpl = self._template
+        reward_time, reward_progress, reward_penalty = episode.step_reward(
+            before[:, SS], z[:, SS], code, frac, self.control_period, self.road, tpl.progress_weight,
+            tpl.reference_speed, tpl.crash_penalty, NUMPY)
         reward = reward_time + reward_progress + reward_penalty
         terminated = code != episode.RUNNING
         truncated = ~terminated & (self.steps >= self.max_episode_steps)
