@@ -54,6 +54,10 @@ def mesh_check(results: dict[tuple[int, str], ocp.OCPResult], verbose: bool = Fa
     for cell, r in sorted(results.items()):
         fine[cell] = ocp.solve(*cell, mesh=2 * (len(r.mesh) - 1), degree=r.degree, transcription=r.transcription,
                                warm_start=r, verbose=verbose)
+        if not fine[cell].success:  # dirt FWD: the adaptive barrier stalls on the doubled mesh; the monotone converges
+            fine[cell] = ocp.solve(*cell, mesh=2 * (len(r.mesh) - 1), degree=r.degree, transcription=r.transcription,
+                                   warm_start=r, verbose=verbose,
+                                   ipopt_options={"mu_strategy": "monotone", "max_iter": 3000})
         change = fine[cell].manoeuvre_time / r.manoeuvre_time - 1
         print(f"mesh check {cell[0]}{cell[1]}: {r.manoeuvre_time:.5f} -> {fine[cell].manoeuvre_time:.5f} s "
               f"({100 * change:+.4f} %, {fine[cell].status}, {fine[cell].wall_time:.1f} s)", flush=True)

@@ -143,6 +143,9 @@ def test_mesh_doubling_changes_the_time_by_less_than_0_1_percent() -> None:
     for cell in ocp.CHAIN:
         shipped = ocp.load_optimum(*cell)
         fine = ocp.solve(*cell, mesh=2 * (len(shipped.mesh) - 1), degree=shipped.degree, warm_start=shipped)
+        if not fine.success:  # as eval.solve_ocp --mesh-check: dirt FWD converges with the monotone barrier
+            fine = ocp.solve(*cell, mesh=2 * (len(shipped.mesh) - 1), degree=shipped.degree, warm_start=shipped,
+                             ipopt_options={"mu_strategy": "monotone", "max_iter": 3000})
         assert fine.success, (cell, fine.status)
         assert abs(fine.manoeuvre_time / shipped.manoeuvre_time - 1) < 1e-3, (cell, fine.manoeuvre_time)
 
