@@ -243,6 +243,7 @@ def to_markdown(results: Sequence[CellResult]) -> str:
              f"finished / {len(RANDOM_STARTS)} seeded randomised starts and their mean time; perturbed: finished / "
              f"{len(PERTURBATIONS)} models ({', '.join(p.name for p in PERTURBATIONS)}) and their mean time. "
              "DNF: the nominal run did not finish (reason in brackets).", ""]
+    lines += summary_markdown(results)
     for cell in results:
         paper_time, paper_exit = TABLE4[(cell.tyre, cell.layout)]
         head = f"## Tyre {cell.tyre} ({TYRES[cell.tyre].name}), {cell.layout.upper()}"
@@ -267,6 +268,34 @@ def to_markdown(results: Sequence[CellResult]) -> str:
                          f"| {_rate_time(r.perturbed_finish_rate, len(PERTURBATIONS), r.perturbed_mean_time_s)} |")
         lines.append("")
     return "\n".join(lines)
+
+
+SUMMARY_DRIVERS = ("sac", "reference", "ocp")
+
+
+def summary_markdown(results: Sequence[CellResult]) -> list[str]:
+    """One line per cell: optimum, paper, and time / gap / random-start finish rate of the shipped SAC driver, the
+    reference driver and the open-loop OCP replay (the rows of the same names below)."""
+    lines = ["## Summary", "", "Nominal time [s] (gap to the optimum [%]; finished randomised starts) per cell.", "",
+             "| cell | optimum [s] | paper [s] | " + " | ".join(SUMMARY_DRIVERS) + " |",
+             "|---|---:|---:|" + "---:|" * len(SUMMARY_DRIVERS)]
+    for cell in results:
+        by_name = {r.driver: r for r in cell.rows}
+        entries = []
+        for name in SUMMARY_DRIVERS:
+            r = by_name.get(name)
+            if r is None:
+                entries.append("-")
+            elif not math.isfinite(r.time_s):
+                entries.append(f"DNF ({r.termination}); {round(r.random_finish_rate * len(RANDOM_STARTS))}/"
+                               f"{len(RANDOM_STARTS)}")
+            else:
+                entries.append(f"{r.time_s:.3f} ({_fmt(r.gap_ocp_pct, 1, True)}; "
+                               f"{round(r.random_finish_rate * len(RANDOM_STARTS))}/{len(RANDOM_STARTS)})")
+        optimum = f"{cell.optimum.manoeuvre_time:.3f}" if cell.optimum is not None else "-"
+        lines.append(f"| {cell.tyre}-{cell.layout} | {optimum} | {TABLE4[(cell.tyre, cell.layout)][0]:.3f} | "
+                     + " | ".join(entries) + " |")
+    return lines + [""]
 
 
 def _rows(results: Sequence[CellResult]) -> list[Row]:
