@@ -46,7 +46,7 @@ class PolicyDriver:
         return action
 
 
-def evaluate(driver: Any, config: TrainConfig, starts: int) -> dict[str, float]:
+def evaluate(driver: Any, config: TrainConfig, starts: int) -> dict[str, Any]:
     """Nominal start plus ``starts`` seeded randomised starts; time and gap are those of the nominal run."""
     env = UTurnEnv(**config.env_kwargs())
     nominal = rollout(env, driver, seed=0)
@@ -114,7 +114,7 @@ def append_history(path: Path, row: dict[str, Any]) -> None:
         writer.writerow(row)
 
 
-def save_policy(model: SAC, folder: Path, config: TrainConfig, result: dict[str, Any] | None = None) -> None:
+def save_policy(model: Any, folder: Path, config: TrainConfig, result: dict[str, Any] | None = None) -> None:
     """What inference needs: the policy weights (``policy.pt``) and ``config.json`` (+ ``result.json``)."""
     folder.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
@@ -125,7 +125,7 @@ def save_policy(model: SAC, folder: Path, config: TrainConfig, result: dict[str,
         write_atomic(folder / "result.json", json.dumps(result, indent=2, default=float))
 
 
-def save_checkpoint(model: SAC, run_dir: Path, best_score: float) -> None:
+def save_checkpoint(model: Any, run_dir: Path, best_score: float) -> None:
     folder = run_dir / CHECKPOINTS
     folder.mkdir(parents=True, exist_ok=True)
     model.save(folder / "model.tmp.zip")
@@ -172,7 +172,8 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
         model = SAC.load(ckpt / "model.zip", env=env, device=config.device)
         model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         best_score = json.loads((ckpt / "state.json").read_text())["best_score"]
-        print(f"resuming {run_dir} at {model.num_timesteps} steps (buffer {model.replay_buffer.size()})")
+        buffer = model.replay_buffer
+        print(f"resuming {run_dir} at {model.num_timesteps} steps (buffer {buffer.size() if buffer else 0})")
     else:
         if ckpt.exists():
             raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or another --out")

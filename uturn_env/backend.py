@@ -15,7 +15,7 @@ import numpy as np
 try:  # casadi is a hard dependency of the package, but keep the numpy path importable without it
     import casadi as ca
 except ImportError:  # pragma: no cover
-    ca = None
+    ca = None  # type: ignore[assignment]
 
 
 class NumpyOps:

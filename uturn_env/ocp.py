@@ -157,7 +157,7 @@ class OCPResult:
         try:
             with os.fdopen(fd, "wb") as fh:
                 np.savez(fh, format=np.asarray(FILE_FORMAT), state_names=np.asarray(STATE_NAMES),
-                         limits=limits, **arrays, **scalars)
+                         limits=limits, **arrays, **scalars)  # type: ignore[arg-type]
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
@@ -204,7 +204,8 @@ def load(path: str | os.PathLike) -> OCPResult:
     scalars["success"], scalars["iterations"], scalars["degree"] = (bool(scalars["success"]),
                                                                     int(scalars["iterations"]), int(scalars["degree"]))
     limits = DriverLimits(**{k: float(v) for k, v in zip(_LIMIT_FIELDS, content["limits"])})
-    return OCPResult(limits=limits, **scalars, **{k: np.asarray(content[k], dtype=float) for k in _ARRAY_FIELDS})
+    arrays = {k: np.asarray(content[k], dtype=float) for k in _ARRAY_FIELDS}
+    return OCPResult(limits=limits, **scalars, **arrays)  # type: ignore[arg-type]
 
 
 def optimum_path(tyre: int, layout: str) -> Path:
@@ -385,7 +386,7 @@ def _symbolic_model(p: Any, limits: DriverLimits, guards: Any) -> Any:
     values = dict(zip(PARAMETER_NAMES, [p[i] for i in range(len(PARAMETER_NAMES))]))
     vehicle = SimpleNamespace(**{name: values[name] for name in VEHICLE_FIELDS})
     for name, attr in vars(Vehicle).items():
-        if isinstance(attr, property):
+        if isinstance(attr, property) and attr.fget is not None:
             setattr(vehicle, name, attr.fget(vehicle))
     tyre = SimpleNamespace(B=values["B"], C=values["C"], D=values["D"], E=values["E"], name="parametric")
     layout = SimpleNamespace(name="parametric", drive_split=values["drive_split"])
@@ -433,12 +434,16 @@ def _build(road: Road, limits: DriverLimits, guards: Any, edges: np.ndarray, deg
     path_lo = [-np.inf, -road.right_width, -road.right_width, 0.5]
     path_hi = [1.0, road.left_width, road.left_width, np.inf]
 
-    w, w_lo, w_hi = [], [], []  # decision variables and their bounds
+    w: list[Any] = []  # decision variables and their bounds
+    w_lo: list[Any] = []
+    w_hi: list[Any] = []
     state_blocks: list[int] = []
     state_ss: list[float] = []
     u_blocks: list[int] = []
     duplicates: set[int] = set()
-    g, g_lo, g_hi = [], [], []
+    g: list[Any] = []
+    g_lo: list[Any] = []
+    g_hi: list[Any] = []
     x_lo, x_hi = _bounds(limits)
     x_lo, x_hi = x_lo / scale, x_hi / scale
 

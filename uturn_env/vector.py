@@ -103,7 +103,7 @@ class UTurnVectorEnv(VectorEnv):
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         a = check_actions(actions, self.num_envs)
-        restart = np.flatnonzero(self._needs_reset) if self.autoreset_mode == AutoresetMode.NEXT_STEP else []
+        restart: Any = np.flatnonzero(self._needs_reset) if self.autoreset_mode == AutoresetMode.NEXT_STEP else []
         before = self._z
         self.integrator.control(before, a, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
