@@ -208,6 +208,7 @@ def test_backends_agree():
     for c_arr, np_arr in zip(*outs):
         np.testing.assert_allclose(c_arr, np_arr, rtol=1e-10, atol=1e-10)
     assert len(set(outs[0][2])) > 1  # the random states end in several different ways
+    np.testing.assert_allclose(c_int.observe(z), np_int.observe(z), rtol=1e-10, atol=1e-10)
 
 
 def test_guards_inactive_in_normal_range():

@@ -141,6 +141,17 @@ static int control_one(work_t* wk, int n_sub, const double* zi, const double* ai
   return failed;
 }
 
+/* observations of n states (as a control step that ends in them reports them) */
+int uturn_observe(long n, const double* z, double* zout, double* obs, double* code, double* frac) {
+  work_t wk;
+  int failed = 0;
+  if (work_alloc(&wk)) return 1;
+  for (long i = 0; i < n; ++i)
+    failed |= outcome(&wk, z + i * NZ, z + i * NZ, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
+  work_free(&wk);
+  return failed;
+}
+
 /* one control step: driver rates, n_sub substeps, power cap, observation, termination code, finish fraction.
    A car whose state turns non-finite keeps its previous state and gets the code DIVERGED. */
 int uturn_control(long n, int n_sub, const double* z, const double* action, double* zout, double* obs,
@@ -171,7 +182,7 @@ int uturn_control(long n, int n_sub, const double* z, const double* action, doub
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, Any] = {}
-_SOURCE_VERSION = "7"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
+_SOURCE_VERSION = "8"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
 
 
 def cache_dir() -> Path:
@@ -243,7 +254,8 @@ def _load_library(model: Model, road: Road, dt: float, h: float) -> Any:
         if key not in _LIBS:
             lib = ctypes.CDLL(str(_compile(model, road, dt, h)))
             ptr = ctypes.c_void_p
-            lib.uturn_batch.restype = lib.uturn_control.restype = ctypes.c_int
+            lib.uturn_batch.restype = lib.uturn_control.restype = lib.uturn_observe.restype = ctypes.c_int
+            lib.uturn_observe.argtypes = [ctypes.c_long, ptr, ptr, ptr, ptr, ptr]
             lib.uturn_batch.argtypes = [ctypes.c_long, ctypes.c_int, ptr, ptr, ptr]
             lib.uturn_control.argtypes = [ctypes.c_long, ctypes.c_int, ptr, ptr, ptr, ptr, ptr, ptr]
             _LIBS[key] = lib
@@ -333,6 +345,14 @@ class Integrator:
 
     def observe(self, z: np.ndarray) -> np.ndarray:
         """(N, 27) float64 observations of the states z (N, 16), as a control step would report them."""
+        if self._lib is not None:
+            n = z.shape[0]
+            z = np.ascontiguousarray(z, dtype=np.float64)
+            obs, z_out, code, frac = np.empty((n, N_OBS)), np.empty_like(z), np.empty(n), np.empty(n)
+            if self._lib.uturn_observe(n, z.ctypes.data, z_out.ctypes.data, obs.ctypes.data, code.ctypes.data,
+                                       frac.ctypes.data):  # pragma: no cover
+                raise RuntimeError("the compiled model reported an evaluation failure")
+            return obs
         cols = list(z.T)
         _, ob, _, _ = episode.control_outcome(cols, cols, self.model, self.road, NUMPY)
         return np.stack(np.broadcast_arrays(*ob), axis=1)
