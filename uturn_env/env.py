@@ -241,9 +241,12 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
             self.path.append(self._position())
         if self.render_mode == "human":
             self.render()
-        info = self._info()
-        info.update(reward_time=reward_time, reward_progress=reward_progress, reward_penalty=reward_penalty,
-                    termination=episode.TERMINATION_NAMES[code], **info_extra)
+        z = self._z[0]
+        info = {"state": z[:N_STATES].copy(), "steer": float(z[STEER]), "torque": float(z[TORQUE]), "t": self.time,
+                "reward_time": reward_time, "reward_progress": reward_progress, "reward_penalty": reward_penalty,
+                "termination": episode.TERMINATION_NAMES[code]}
+        if info_extra:
+            info.update(info_extra)
         return self._obs[0].astype(np.float32), reward, code != episode.RUNNING, False, info
 
     def render(self) -> np.ndarray | None:
