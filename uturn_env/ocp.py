@@ -61,6 +61,7 @@ from .dynamics import (
     driven_spin,
     trim_state,
 )
+from .episode import axle_offsets
 from .params import TYRES, DriverLimits, Layout, LayoutLike, Model, Tyre, TyreLike, Vehicle, make_model
 from .road import U_TURN, Road
 
@@ -428,8 +429,7 @@ def _build(road: Road, limits: DriverLimits, guards: Any, edges: np.ndarray, deg
     # ---- path constraints: power (33), rear and front axle on the road (34, 35), moving forward along the road
     spin = driven_spin(x_si[I_TORQUE], x14[OMEGA_R], x14[OMEGA_F], model, ops)
     power = x_si[I_TORQUE] * spin * veh.weight / veh.max_power
-    sin_a = ca.sin(x14[ALPHA])
-    rear, front = x14[SN] - veh.cg_to_rear * sin_a, x14[SN] + veh.cg_to_front * sin_a
+    rear, front = axle_offsets(x14, model, ops)  # the env's road-edge rule, the same expression
     path = ca.Function("path", [xs, ks, params], [ca.vertcat(power, rear, front, ss_rate)])
     path_lo = [-np.inf, -road.right_width, -road.right_width, 0.5]
     path_hi = [1.0, road.left_width, road.left_width, np.inf]
