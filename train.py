@@ -32,6 +32,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
     p.add_argument("--init-from", help="start from the weights of another run's checkpoint (runs/<name>/checkpoints/"
                    "model.zip): transfer between cells; still pure RL, the replay buffer starts empty")
+    p.add_argument("--start-spread", type=float, metavar="M",
+                   help="spread the training starts over the first M metres of the road (reset option "
+                        "distance_noise; default: agents/sac.toml, 0 = all at the start line)")
+    p.add_argument("--start-speed-noise", type=float, metavar="MPS",
+                   help="half-width [m/s] of the training start-speed noise (default: agents/sac.toml)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     return p.parse_args(argv)
 
@@ -46,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
             "timesteps": args.timesteps, "seed": args.seed, "n_envs": args.n_envs, "device": args.device,
             "gradient_steps": args.gradient_steps, "target_entropy": args.target_entropy,
             "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads,
-            "init_from": args.init_from})
+            "init_from": args.init_from, "start_distance_noise": args.start_spread,
+            "start_speed_noise": args.start_speed_noise})
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

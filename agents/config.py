@@ -14,6 +14,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
+from uturn_env.env import RANDOM_START
 from uturn_env.params import get_layout, get_tyre
 
 HYPERPARAMS = Path(__file__).with_name("sac.toml")
@@ -44,6 +45,8 @@ class TrainConfig:
     reference_speed: float = 20.0
     crash_penalty: float = 10.0
     random_starts: bool = True
+    start_speed_noise: float = 1.0  # [m/s] half-width of the training start-speed noise (RANDOM_START's is 1)
+    start_distance_noise: float = 0.0  # [m] spread of the training starts down the road (reset option)
     eval_freq: int = 5000
     eval_starts: int = 5
     checkpoint_freq: int = 10000
@@ -59,6 +62,15 @@ class TrainConfig:
         return {"tyre": self.tyre, "layout": self.layout, "control_period": self.control_period,
                 "progress_weight": self.progress_weight, "reference_speed": self.reference_speed,
                 "crash_penalty": self.crash_penalty}
+
+    def start_options(self) -> dict[str, float] | None:
+        """Reset options of the training env: RANDOM_START with this run's speed noise and distance spread."""
+        if not self.random_starts:
+            return None
+        options = {**RANDOM_START, "speed_noise": float(self.start_speed_noise)}
+        if self.start_distance_noise:
+            options["distance_noise"] = float(self.start_distance_noise)
+        return options
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2)
@@ -85,6 +97,10 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
     for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads"):
         if int(getattr(config, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
+    for name in ("start_speed_noise", "start_distance_noise"):
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            raise ValueError(f"{name} must be a number >= 0, got {value!r}")
     return config
 
 

@@ -137,8 +137,9 @@ def save_checkpoint(model: Any, run_dir: Path, best_score: float) -> None:
 
 def make_env(config: TrainConfig) -> VecMonitor:
     vec = make_sb3_vec_env(num_envs=config.n_envs, seed=config.seed, **config.env_kwargs())
-    if config.random_starts:
-        vec.set_options(RANDOM_START)
+    options = config.start_options()
+    if options:
+        vec.set_options(options)
     return VecMonitor(vec)
 
 

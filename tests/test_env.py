@@ -141,6 +141,39 @@ def test_seeded_random_starts_are_reproducible():
     assert env.state[0] == pytest.approx(55 / 3.6)  # randomisation is off by default
 
 
+def test_distance_starts_down_the_road():
+    env = UTurnEnv(1, "awd")
+    length = env.road.length
+    obs, info = env.reset(seed=0, options={"distance": 40.0})
+    assert info["state"][11] == 40.0 and info["t"] == 0.0
+    assert obs[19] == pytest.approx((length - 40.0) / length, abs=1e-6)
+    assert obs[20] == pytest.approx(1.0)  # on the arc: K * 10 m = 1
+    # the distance draw comes after speed/offset/heading, so RANDOM_START resets are unchanged by it
+    env.reset(seed=3, options=RANDOM_START)
+    plain = env.state.copy()
+    spread = [env.reset(seed=s, options={**RANDOM_START, "distance_noise": 30.0})[1]["state"] for s in range(200)]
+    assert np.array_equal(spread[3][[0, 12, 13]], plain[[0, 12, 13]])
+    ss = np.array([s[11] for s in spread])
+    assert ss.min() == 0.0 and ss.max() <= 30.0
+    assert 0.4 < np.mean(ss == 0.0) < 0.6  # noise clipped at the start line: about half start there
+    # a reward step from a spread start telescopes from its own distance
+    _, reward, _, _, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
+    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"])
+    assert info["reward_progress"] == pytest.approx((info["state"][11] - spread[-1][11]) / 20.0, rel=1e-9)
+
+
+@pytest.mark.parametrize("options,match", [
+    ({"distance": -1.0}, "'distance' must be in"),
+    ({"distance": 91.5}, "'distance' must be in"),
+    ({"distance_noise": -2.0}, "'distance_noise' must be >= 0"),
+    ({"distance": float("nan")}, "'distance' must be a finite number"),
+    ({"start_line": 1.0}, "unknown reset option"),
+])
+def test_bad_distance_options(options, match):
+    with pytest.raises(ValueError, match=match):
+        UTurnEnv(1, "awd").reset(seed=0, options=options)
+
+
 @pytest.mark.parametrize("kwargs,match", [
     ({"tyre": 5}, "unknown tyre 5"),
     ({"layout": "xwd"}, "unknown layout 'xwd'"),

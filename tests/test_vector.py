@@ -33,6 +33,17 @@ def test_batched_equals_single(backend):
     assert done_single or k == steps - 1
 
 
+def test_batched_distance_starts_equal_single():
+    options = {**RANDOM_START, "distance_noise": 30.0}
+    venv = UTurnVectorEnv(num_envs=5, tyre=1, layout="rwd")
+    vobs, _ = venv.reset(seed=list(range(5)), options=options)
+    env = UTurnEnv(1, "rwd")
+    for i in range(5):
+        obs, info = env.reset(seed=i, options=options)
+        np.testing.assert_array_equal(venv.states[i], info["state"])
+        np.testing.assert_allclose(vobs[i], obs, atol=1e-6)
+
+
 def test_batched_equals_single_through_a_finish():
     n = 3
     driver = PathFollower(tyre=3)

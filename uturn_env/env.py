@@ -19,7 +19,8 @@ from .simulate import N_SIM, STEER, TORQUE, Integrator
 START_SPEED = 55.0 / 3.6  # [m/s] Table 3
 #: The randomised starts used for robustness work and the leaderboard: uniform +- these around Table 3.
 RANDOM_START = {"speed_noise": 1.0, "offset_noise": 0.5, "heading_noise": 0.05}
-_RESET_KEYS = {"speed", "offset", "heading", "speed_noise", "offset_noise", "heading_noise"}
+_RESET_KEYS = {"speed", "offset", "heading", "distance", "speed_noise", "offset_noise", "heading_noise",
+               "distance_noise"}
 
 
 def resolve_limits(limits: DriverLimits | None, **overrides: float | None) -> DriverLimits:
@@ -99,7 +100,11 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     free-rolling wheels, static loads (61 % front), zero tyre forces, steer and torque 0.
     ``reset(options=...)`` accepts ``speed`` [m/s], ``offset`` [m], ``heading`` [rad] for the nominal start, and
     ``speed_noise``, ``offset_noise``, ``heading_noise`` for uniform noise of that half-width around it
-    (``uturn_env.RANDOM_START`` is the set the leaderboard uses); all off by default.
+    (``uturn_env.RANDOM_START`` is the set the leaderboard uses); all off by default. For training curricula,
+    ``distance`` [m] starts the car further down the road (ss = distance, in straight running: the trim state
+    above at that ss, steer and torque 0) and ``distance_noise`` adds uniform noise of that half-width to it,
+    clipped to [0, L): ``{"distance_noise": 30.0}`` starts half of the episodes at the start line and the rest spread
+    over the first straight. ``info["t"]`` and the reward count from the reset either way.
 
     ## Episode End
     Termination (``info["termination"]``):
@@ -205,8 +210,8 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        speed, offset, heading = start_conditions(options, self.np_random)
-        self._z[0, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading)
+        speed, offset, heading, distance = start_conditions(options, self.np_random, self.road.length)
+        self._z[0, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading, ss=distance)
         self._z[0, STEER] = self._z[0, TORQUE] = 0.0
         self.time = 0.0
         self.path = []
@@ -295,8 +300,11 @@ def check_action(action: Any) -> tuple[float, float]:
     return a0, a1
 
 
-def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator) -> tuple[float, float, float]:
-    """(speed [m/s], offset [m], heading [rad]) of a reset, from Table 3 and ``options`` (see UTurnEnv)."""
+def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator,
+                     road_length: float = U_TURN.length) -> tuple[float, float, float, float]:
+    """(speed [m/s], offset [m], heading [rad], distance ss [m]) of a reset, from Table 3 and ``options`` (see
+    UTurnEnv). The random draws of speed/offset/heading come first and do not depend on the distance options, so
+    ``RANDOM_START`` resets are the same with or without them."""
     options = dict(options or {})
     unknown = set(options) - _RESET_KEYS
     if unknown:
@@ -309,10 +317,16 @@ def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator) -
     speed = float(options.get("speed", START_SPEED))
     offset = float(options.get("offset", 0.0))
     heading = float(options.get("heading", 0.0))
+    distance = float(options.get("distance", 0.0))
+    if not 0.0 <= distance < road_length:
+        raise ValueError(f"reset option 'distance' must be in [0, {road_length:g}) m, got {distance!r}")
     noise = [float(options.get(k, 0.0)) for k in ("speed_noise", "offset_noise", "heading_noise")]
     if any(noise):
         du, dn, da = rng.uniform(-1.0, 1.0, 3) * noise
         speed, offset, heading = speed + du, offset + dn, heading + da
+    distance_noise = float(options.get("distance_noise", 0.0))
+    if distance_noise:
+        distance = min(max(distance + rng.uniform(-1.0, 1.0) * distance_noise, 0.0), road_length - 1.0)
     if speed < 2 * episode.STALL_SPEED:
         raise ValueError(f"start speed must be >= {2 * episode.STALL_SPEED} m/s, got {speed!r}")
-    return speed, offset, heading
+    return speed, offset, heading, distance

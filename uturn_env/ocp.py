@@ -592,7 +592,8 @@ def solve(
     started = _time.perf_counter()
     edges = make_mesh(road, mesh)
     options = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_iter": 15, "max_iter": 1000,
-               "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps"}
+               "mu_strategy": "adaptive", "print_level": 5 if verbose else 0, "sb": "yes", "linear_solver": "mumps",
+               "mumps_pivot_order": 5}
     if warm_start is not None:
         options["mu_init"] = 1e-3
     options.update(ipopt_options or {})

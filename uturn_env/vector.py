@@ -160,8 +160,8 @@ class UTurnVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
         for i in index:
-            speed, offset, heading = start_conditions(self._options, self._rngs[i])
-            self._z[i, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading)
+            speed, offset, heading, distance = start_conditions(self._options, self._rngs[i], self.road.length)
+            self._z[i, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading, ss=distance)
             self._z[i, STEER] = self._z[i, TORQUE] = 0.0
             self.time[i] = 0.0
             self.steps[i] = 0
