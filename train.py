@@ -25,6 +25,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--learning-rate", type=float, help="Adam learning rate (default: agents/sac.toml)")
+    p.add_argument("--learning-starts", type=int, help="env steps of uniform random actions before the first update "
+                   "(default: agents/sac.toml)")
     p.add_argument("--gradient-steps", type=int, help="gradient steps per batched env step (default: agents/sac.toml)")
     p.add_argument("--target-entropy", type=float, help="SAC entropy target (default: agents/sac.toml)")
     p.add_argument("--eval-freq", type=int, help="env steps between deterministic evaluations")
@@ -37,6 +40,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                         "distance_noise; default: agents/sac.toml, 0 = all at the start line)")
     p.add_argument("--start-speed-noise", type=float, metavar="MPS",
                    help="half-width [m/s] of the training start-speed noise (default: agents/sac.toml)")
+    p.add_argument("--demo-episodes", type=int, metavar="N",
+                   help="OCP-ASSISTED VARIANT (not pure RL): put N replays of the cell's optimum into the replay "
+                        "buffer and behaviour-clone the actor on them first (default 0 = pure RL)")
+    p.add_argument("--demo-noise", type=float, help="action-noise std of the demonstration replays (default 0.1)")
+    p.add_argument("--bc-steps", type=int, help="behaviour-cloning steps on the demonstrations (default 2000)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (for logs)")
     return p.parse_args(argv)
 
@@ -49,10 +57,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = resolve(args.tyre, args.layout, {
             "timesteps": args.timesteps, "seed": args.seed, "n_envs": args.n_envs, "device": args.device,
-            "gradient_steps": args.gradient_steps, "target_entropy": args.target_entropy,
+            "gradient_steps": args.gradient_steps, "learning_rate": args.learning_rate,
+            "learning_starts": args.learning_starts,
+            "target_entropy": args.target_entropy,
             "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads,
             "init_from": args.init_from, "start_distance_noise": args.start_spread,
-            "start_speed_noise": args.start_speed_noise})
+            "start_speed_noise": args.start_speed_noise, "demo_episodes": args.demo_episodes,
+            "demo_action_noise": args.demo_noise, "bc_steps": args.bc_steps})
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

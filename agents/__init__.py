@@ -53,16 +53,26 @@ class SACDriver:
         return action
 
 
-def model_folder(tyre: int, layout: str) -> Path:
+#: Shipped driver families: "sac" (pure RL, the default drivers) and "sac-demo" (the OCP-assisted variant,
+#: started from demonstrations of the optimum, see agents.demos), in models/ and models/sac-demo/.
+VARIANTS = ("sac", "sac-demo")
+
+
+def model_folder(tyre: int, layout: str, variant: str = "sac") -> Path:
     from uturn_env.params import get_layout, get_tyre
 
     get_tyre(tyre)
-    return MODELS / f"tyre{int(tyre)}_{get_layout(layout).name}"
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown driver variant {variant!r}: allowed are {', '.join(VARIANTS)}")
+    base = MODELS if variant == "sac" else MODELS / variant
+    return base / f"tyre{int(tyre)}_{get_layout(layout).name}"
 
 
-def load(tyre: int, layout: str) -> SACDriver:
-    """The shipped SAC driver of a cell (``models/tyre<T>_<layout>/``)."""
-    folder = model_folder(tyre, layout)
+def load(tyre: int, layout: str, variant: str = "sac") -> SACDriver:
+    """The shipped driver of a cell: pure-RL SAC (``models/tyre<T>_<layout>/``) or, with ``variant="sac-demo"``,
+    the OCP-assisted one (``models/sac-demo/tyre<T>_<layout>/``)."""
+    folder = model_folder(tyre, layout, variant)
     if not folder.exists():
-        raise FileNotFoundError(f"no shipped SAC driver for tyre {tyre}, layout {layout!r} (looked in {folder})")
+        raise FileNotFoundError(f"no shipped {variant} driver for tyre {tyre}, layout {layout!r} "
+                                f"(looked in {folder})")
     return SACDriver(folder)

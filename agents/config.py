@@ -53,6 +53,15 @@ class TrainConfig:
     threads: int = 1
     device: str = "cpu"
     init_from: str | None = None  # a checkpoint (model.zip) of another run whose weights start this one
+    # OCP-assisted variant (agents.demos): 0 = pure RL, the default drivers
+    demo_episodes: int = 0  # replays of the cell's optimum put into the replay buffer before the first update
+    demo_action_noise: float = 0.1  # std of the action noise of the replays after the first (noise-free) one
+    bc_steps: int = 2000  # behaviour-cloning steps of the actor on the demonstrations (only with demo_episodes)
+
+    @property
+    def variant(self) -> str:
+        """"sac" (pure RL) or "sac-demo" (started from OCP demonstrations, see agents.demos)."""
+        return "sac-demo" if self.demo_episodes else "sac"
 
     @property
     def cell(self) -> str:
@@ -97,7 +106,10 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
     for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads"):
         if int(getattr(config, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
-    for name in ("start_speed_noise", "start_distance_noise"):
+    if int(config.demo_episodes) < 0 or int(config.bc_steps) < 0:
+        raise ValueError(f"demo_episodes and bc_steps must be >= 0, got {config.demo_episodes!r}, "
+                         f"{config.bc_steps!r}")
+    for name in ("start_speed_noise", "start_distance_noise", "demo_action_noise"):
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
             raise ValueError(f"{name} must be a number >= 0, got {value!r}")

@@ -26,7 +26,8 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
     config = load_config(source / "config.json")
     history = list(csv.DictReader((run_dir / "eval.csv").open())) if (run_dir / "eval.csv").exists() else []
     state = json.loads((run_dir / "checkpoints" / "state.json").read_text())
-    target = models / f"tyre{config.tyre}_{config.layout}"
+    base = models if config.variant == "sac" else models / config.variant
+    target = base / f"tyre{config.tyre}_{config.layout}"
     target.mkdir(parents=True, exist_ok=True)
     for name in ("policy.pt", "config.json", "result.json"):
         shutil.copyfile(source / name, target / name)
@@ -35,6 +36,17 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
     command = (f"python train.py --tyre {config.tyre} --layout {config.layout} --seed {config.seed} "
                f"--timesteps {config.timesteps} --n-envs {config.n_envs} --gradient-steps {config.gradient_steps} "
                f"--target-entropy {config.target_entropy:g}")
+    if config.learning_rate != 7e-4:
+        command += f" --learning-rate {config.learning_rate:g}"
+    if config.learning_starts != 2000:
+        command += f" --learning-starts {config.learning_starts}"
+    if config.eval_freq != 5000:
+        command += f" --eval-freq {config.eval_freq}"
+    if config.start_distance_noise:
+        command += f" --start-spread {config.start_distance_noise:g} --start-speed-noise {config.start_speed_noise:g}"
+    if config.demo_episodes:
+        command += (f" --demo-episodes {config.demo_episodes} --demo-noise {config.demo_action_noise:g}"
+                    f" --bc-steps {config.bc_steps}")
     if config.init_from:
         command += f" --init-from {config.init_from}"
     meta = {
@@ -45,6 +57,8 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
         "kept_at_timesteps": json.loads((source / "result.json").read_text()).get("timesteps"),
         "wall_seconds": float(history[-1]["wall_s"]) if history else None,
         "init_from": config.init_from,
+        "variant": config.variant,
+        "uses_ocp_data": bool(config.demo_episodes),
         "machine": "2-core CPU, torch threads 1, two trainings in parallel",
     }
     write_atomic(target / "meta.json", json.dumps(meta, indent=2))
@@ -52,17 +66,18 @@ def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
 
 
 def pick_per_cell(runs: list[Path], which: str = "best") -> list[Path]:
-    """Of several runs per cell, the one whose kept policy evaluated best (finish rate first, then time)."""
+    """Of several runs per cell and variant, the one whose kept policy evaluated best (finish rate first, then
+    time)."""
     from .training import score
 
-    best: dict[tuple[int, str], tuple[float, Path]] = {}
+    best: dict[tuple[str, int, str], tuple[float, Path]] = {}
     for run in runs:
         result_file = Path(run) / which / "result.json"
         if not result_file.exists():
             continue
         config = load_config(Path(run) / which / "config.json")
         value = score(json.loads(result_file.read_text()))
-        key = (config.tyre, config.layout)
+        key = (config.variant, config.tyre, config.layout)
         if key not in best or value > best[key][0]:
             best[key] = (value, Path(run))
     return [run for _, run in sorted(best.values(), key=lambda item: str(item[1]))]

@@ -189,6 +189,18 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
             except Exception as err:  # noqa: BLE001 - wrong architecture or not an SB3 SAC file
                 raise ValueError(f"--init-from: cannot load {source} into this model: {err}") from err
             print(f"initialised from {source}")
+        if config.demo_episodes:  # the OCP-assisted variant (agents.demos); never the default drivers
+            from .demos import behaviour_clone, fill_buffer, record
+
+            demos = record(config.tyre, config.layout, config.demo_episodes, config.demo_action_noise,
+                           seed=config.seed, env_kwargs=config.env_kwargs())
+            fill_buffer(model.replay_buffer, demos)
+            mse = behaviour_clone(model, demos, config.bc_steps, config.batch_size, config.seed)
+            summary = {"episodes": demos.episodes, "transitions": len(demos), "finished": demos.finished,
+                       "nominal_replay_time": demos.nominal_time, "bc_steps": config.bc_steps, "bc_mse": mse}
+            write_atomic(run_dir / "demos.json", json.dumps(summary, indent=2))
+            print(f"demonstrations: {len(demos)} transitions from {demos.episodes} replays of the optimum "
+                  f"({demos.finished} finished); behaviour cloning mse {mse:.4f}")
     write_atomic(run_dir / "config.json", config.to_json())
     callback = EvalCheckpointCallback(config, run_dir, best_score)
     remaining = config.timesteps - model.num_timesteps

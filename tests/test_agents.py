@@ -99,3 +99,46 @@ def test_shipped_driver_reproduces_its_recorded_time(tyre, layout):
         assert not episode.finished
     else:
         assert episode.finished and episode.time == pytest.approx(recorded, rel=0.01)
+
+
+def test_demonstrations_replay_the_optimum():
+    from agents.demos import behaviour_clone, fill_buffer, record
+    from uturn_env.ocp import load_optimum
+
+    demos = record(4, "fwd", 3, 0.1, seed=0)
+    # the noise-free replay of gravel FWD finishes within 0.1 % of the optimum (results/replay.md: +0.002 s)
+    assert demos.nominal_time == pytest.approx(load_optimum(4, "fwd").manoeuvre_time, rel=1e-3)
+    assert demos.finished >= 1 and len(demos) > 3 * 100 and demos.done.sum() == 3
+    # telescoping reward of the nominal replay: -T + L / 20 m/s (up to the float32 storage)
+    first = int(np.argmax(demos.done)) + 1
+    assert demos.reward[:first].sum() == pytest.approx(-demos.nominal_time + 91.416 / 20.0, abs=1e-4)
+    config = resolve(4, "fwd", {"n_envs": 4})
+    from agents.training import build_model, make_env
+
+    model = build_model(config, make_env(config), None)
+    fill_buffer(model.replay_buffer, demos)
+    assert model.replay_buffer.size() * 4 >= len(demos)
+    before = behaviour_clone(model, demos, 1, seed=0)
+    after = behaviour_clone(model, demos, 300, seed=0)
+    assert after < 0.5 * before
+    with pytest.raises(ValueError, match="demo episodes must be"):
+        record(4, "fwd", 0, 0.1)
+
+
+def test_demo_variant_is_labelled_and_shipped_apart(tmp_path):
+    from agents.export import export
+
+    out = tmp_path / "demo"
+    done = run_train("--tyre", "4", "--layout", "fwd", "--out", str(out), "--no-progress", "--timesteps", "40",
+                     "--demo-episodes", "2", "--bc-steps", "20", "--learning-starts", "0", "--eval-freq", "40")
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "demonstrations:" in done.stdout
+    summary = json.loads((out / "demos.json").read_text())
+    assert summary["episodes"] == 2 and summary["transitions"] > 100
+    target = export(out, models=tmp_path / "models")
+    assert target == tmp_path / "models" / "sac-demo" / "tyre4_fwd"
+    meta = json.loads((target / "meta.json").read_text())
+    assert meta["variant"] == "sac-demo" and meta["uses_ocp_data"] is True
+    assert "--demo-episodes 2" in meta["command"] and "--learning-starts 0" in meta["command"]
+    with pytest.raises(ValueError, match="unknown driver variant"):
+        agents.model_folder(4, "fwd", "ppo")
