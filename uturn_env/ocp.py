@@ -14,7 +14,11 @@ so the free final time becomes a state ``t`` with dt/dss = 1 / (dss/dt) = (1 - s
   at ss = L, everything else free;
 * initial guess: a friction-limited speed profile along the centre line, or a previous :class:`OCPResult`
   interpolated on ss (``warm_start``);
-* solve: IPOPT with the exact Hessian of the SX-expanded problem;
+* solve: IPOPT with the exact Hessian of the SX-expanded problem, MUMPS with METIS ordering
+  (``mumps_pivot_order`` 5). Measured on this problem (idle 2-core machine, the same 12-cell chain): METIS made
+  the KKT factorisations ~40 % cheaper per iteration than MUMPS' automatic choice and, through different pivoting and
+  inertia corrections, cut several warm starts from 150-250 IPOPT iterations to 20-50 (gravel RWD 132 s -> 1.3 s);
+  the 12-cell chain went from 238 s to 94 s with the same optima (<= 0.007 %);
 * results: :class:`OCPResult`, with time-domain interpolation, ``save``/``load`` and a replay driver for the env.
 
 Mesh nodes sit on the curvature jumps of the road (``road.breakpoints``) and K is evaluated once per interval at its
