@@ -12,7 +12,7 @@ from typing import Any
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
+    import tomli as tomllib  # type: ignore[no-redef,import-not-found]
 
 from uturn_env.env import RANDOM_START
 from uturn_env.params import get_layout, get_tyre

@@ -1,7 +1,10 @@
 """The OCP-assisted variant ("sac-demo"): SAC started from demonstrations of the cell's optimum.
 
-Not the default drivers (those are pure RL, ``demo_episodes = 0``): this variant is a separate, labelled leaderboard
-entry that shows how far SAC gets when it is shown the optimal-control solution first.
+Not the default drivers (those are pure RL, ``demo_episodes = 0``): runs of this variant carry
+``variant = "sac-demo"`` in their config, ``agents.export`` ships them apart (``models/sac-demo/``, loaded with
+``agents.load(tyre, layout, variant="sac-demo")``, ``meta.json`` says ``uses_ocp_data``), and the leaderboard scores
+a run with ``--drivers run:<name>``. It measures how far SAC gets when it is shown the optimal-control solution
+first. ``python train.py --tyre 1 --layout awd --demo-episodes 20 --learning-starts 0``.
 
 * **Demonstrations.** The cell's shipped optimum (:func:`uturn_env.ocp.load_optimum`) is replayed open loop through
   the training env (:class:`uturn_env.ocp.ReplayDriver`, the env's own integrator and control period): once from the

@@ -695,10 +695,17 @@ WARM_FROM: dict[tuple[int, str], tuple[int, str]] = {
 }
 
 
+#: Cells that :func:`solve_all` warm-starts on the final mesh directly from their parent, without the coarse step
+#: of :func:`solve_warm`. Dirt FWD: through the coarse mesh (from dirt AWD, and from wet FWD too) it ends in a 0.24 %
+#: worse local optimum (7.785 s); straight from dirt AWD on the final mesh it finds 7.766 s (362 iterations).
+WARM_DIRECT: frozenset[tuple[int, str]] = frozenset({(3, "fwd")})
+
+
 def solve_all(cells: Any = CHAIN, *, warm_from: dict[tuple[int, str], tuple[int, str]] | None = None,
               on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
     """Solve cells in order, each warm-started (:func:`solve_warm`) from the solved cell ``warm_from`` names
-    (:data:`WARM_FROM` by default), or from the last cell solved when that one is not solved (yet); the first cell,
+    (:data:`WARM_FROM` by default; the cells of :data:`WARM_DIRECT` straight on the final mesh), or from the last
+    cell solved when that one is not solved (yet); the first cell,
     and any cell whose warm solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called
     after each cell; ``kwargs`` go to :func:`solve`. One NLP build serves all cells (see :func:`solve`)."""
     warm_from = WARM_FROM if warm_from is None else warm_from
@@ -708,7 +715,9 @@ def solve_all(cells: Any = CHAIN, *, warm_from: dict[tuple[int, str], tuple[int,
         parent = results.get(warm_from.get((tyre, layout)))  # type: ignore[arg-type]
         guess = parent if parent is not None and parent.success else previous
         result = None
-        if guess is not None:
+        if guess is not None and (tyre, layout) in WARM_DIRECT and guess is parent:
+            result = solve(tyre, layout, warm_start=guess, **kwargs)
+        elif guess is not None:
             result = solve_warm(tyre, layout, guess, **kwargs)
         if result is None or not result.success:
             spent = result.wall_time if result is not None else 0.0
@@ -771,7 +780,8 @@ class ReplayDriver:
 
 
 __all__ = [
-    "CACHE_SIZE", "CHAIN", "PAPER_TABLE4", "PARAMETER_NAMES", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "WARM_FROM",
+    "CACHE_SIZE", "CHAIN", "PAPER_TABLE4", "PARAMETER_NAMES", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "WARM_DIRECT",
+    "WARM_FROM",
     "OCPResult", "ReplayDriver", "cache_info", "clear_cache", "collocation_coefficients", "friction_guess", "load",
     "load_optimum", "make_mesh", "optimum_path", "parameter_values", "solve", "solve_all", "solve_cold",
     "solve_warm",
