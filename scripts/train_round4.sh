@@ -17,9 +17,8 @@ run() {  # tyre layout source-run
   fi
 }
 lane_a() { run 4 awd tyre4_rwd; run 1 awd tyre1_rwd_r3; run 1 fwd tyre1_rwd_r3; run 3 rwd tyre3_fwd;
-           run 4 fwd tyre4_rwd; run 2 rwd tyre2_rwd; }
-lane_b() { run 2 fwd tyre2_rwd; run 3 fwd tyre3_awd_r3; run 2 awd tyre2_rwd; run 4 rwd tyre4_rwd;
-           run 1 rwd tyre1_rwd_r3; run 3 awd tyre3_fwd; }
+           run 4 fwd tyre4_rwd; run 2 rwd tyre2_rwd; run 1 rwd tyre1_awd_r4; }
+lane_b() { run 2 fwd tyre2_rwd; run 3 fwd tyre3_awd_r3; run 2 awd tyre2_rwd; run 4 rwd tyre4_rwd; run 3 awd tyre3_fwd; }
 case "${1:-both}" in
   a) lane_a ;;
   b) lane_b ;;
