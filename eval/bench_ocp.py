@@ -44,7 +44,8 @@ def main(argv: list[str] | None = None) -> None:
             "parameters, so one NLP build per mesh serves all 12 cells.", "",
             "- **chain**: `ocp.solve_all` in a fresh process, as `python -m eval.solve_ocp --all` runs it: dry AWD "
             "cold, every other cell warm-started from the cell `ocp.WARM_FROM` names (coarse mesh, then the final "
-            "mesh). The first cell's time includes the NLP builds.",
+            "mesh; the cells of `ocp.WARM_DIRECT` straight on the final mesh, marked *). The first cell's time "
+            "includes the NLP builds.",
             "- **cold**: `ocp.solve_cold` per cell (coarse mesh from the friction guess, then the final mesh), NLPs "
             "already built.", "",
             "| cell | warm from | chain [s] | chain it (final) | cold [s] | cold it (coarse + final) "
@@ -75,9 +76,11 @@ def main(argv: list[str] | None = None) -> None:
         cold_wall = time.perf_counter() - t0
         cold_total += cold_wall
         parent = ocp.WARM_FROM.get(cell)
+        direct = "*" if cell in ocp.WARM_DIRECT else ""
         flags = "".join("" if r.success else f" ({name}: {r.status})" for name, r in (("chain", result),
                                                                                       ("cold", cold)))
-        rows.append(f"| {cell[0]}{cell[1]} | {f'{parent[0]}{parent[1]}' if parent else 'cold'} | {chain_wall:.1f} "
+        source = f"{parent[0]}{parent[1]}{direct}" if parent else "cold"
+        rows.append(f"| {cell[0]}{cell[1]} | {source} | {chain_wall:.1f} "
                     f"| {result.iterations} | {cold_wall:.1f} | {coarse.iterations} + {cold.iterations} | "
                     f"{result.manoeuvre_time:.4f} | {cold.manoeuvre_time:.4f}{flags} |")
         print(rows[-1], flush=True)

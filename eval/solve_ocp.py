@@ -5,7 +5,8 @@
     python -m eval.solve_ocp --mesh-check           # only the mesh-doubling check of the shipped optima
 
 Warm-start tree (``--all``): dry AWD is solved cold (coarse mesh, then the final mesh); every other cell starts from
-the solved cell uturn_env.ocp.WARM_FROM names (through the coarse mesh), and falls back on a cold solve if that
+the solved cell uturn_env.ocp.WARM_FROM names (through the coarse mesh; those in WARM_DIRECT straight on the final
+mesh), and falls back on a cold solve if that
 fails. One NLP build per mesh serves all cells (the cell's numbers are NLP parameters). Solutions go to
 uturn_env/data/optima/ (the shipped optima) unless --out names another folder.
 

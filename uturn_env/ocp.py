@@ -684,21 +684,21 @@ def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coa
 
 #: The order in which :func:`solve_all` solves the 12 cells: surfaces in order of falling grip, AWD -> FWD -> RWD.
 CHAIN = tuple((tyre, layout) for tyre in (1, 2, 3, 4) for layout in ("awd", "fwd", "rwd"))
-#: Which solved cell warm-starts which (a tree rooted at dry AWD, the one cold solve): AWD warms the other two
-#: layouts of its surface and the next surface's AWD, except dirt RWD, which starts from wet RWD (dirt FWD -> dirt RWD
-#: measured 450-550 fine iterations from every guess tried).
+#: Which solved cell warm-starts which (a tree rooted at dry AWD, the one cold solve). Chosen by a survey of every
+#: earlier-solved neighbour in the chain's own context (IPOPT iterations, MUMPS with METIS): the iteration count of a
+#: warm start is erratic -- wet RWD took 350 final-mesh iterations from wet AWD, 16-218 from dry RWD depending on
+#: how dry RWD itself was reached -- and two guesses lead dirt FWD into a 0.24 % worse local optimum (7.785 s: through
+#: the coarse mesh from dirt AWD, and from wet FWD), so the tree below is a measured one, not a rule; the slow test
+#: and ``eval.bench_ocp`` check that it still reproduces the shipped optima.
 WARM_FROM: dict[tuple[int, str], tuple[int, str]] = {
-    (1, "fwd"): (1, "awd"), (1, "rwd"): (1, "awd"),
-    (2, "awd"): (1, "awd"), (2, "fwd"): (2, "awd"), (2, "rwd"): (2, "awd"),
-    (3, "awd"): (2, "awd"), (3, "fwd"): (3, "awd"), (3, "rwd"): (2, "rwd"),
+    (1, "fwd"): (1, "awd"), (1, "rwd"): (1, "fwd"),
+    (2, "awd"): (1, "awd"), (2, "fwd"): (1, "fwd"), (2, "rwd"): (1, "rwd"),
+    (3, "awd"): (2, "awd"), (3, "fwd"): (2, "awd"), (3, "rwd"): (2, "rwd"),
     (4, "awd"): (3, "awd"), (4, "fwd"): (4, "awd"), (4, "rwd"): (4, "awd"),
 }
-
-
 #: Cells that :func:`solve_all` warm-starts on the final mesh directly from their parent, without the coarse step
-#: of :func:`solve_warm`. Dirt FWD: through the coarse mesh (from dirt AWD, and from wet FWD too) it ends in a 0.24 %
-#: worse local optimum (7.785 s); straight from dirt AWD on the final mesh it finds 7.766 s (362 iterations).
-WARM_DIRECT: frozenset[tuple[int, str]] = frozenset({(3, "fwd")})
+#: of :func:`solve_warm` (measured cheaper there: wet AWD 58 final-mesh iterations, 4.4 s against 7.9 s).
+WARM_DIRECT: frozenset[tuple[int, str]] = frozenset({(2, "awd")})
 
 
 def solve_all(cells: Any = CHAIN, *, warm_from: dict[tuple[int, str], tuple[int, str]] | None = None,
