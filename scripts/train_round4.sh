@@ -5,22 +5,12 @@
 # Usage: [TIMESTEPS=100000] bash scripts/train_round4.sh [a|b|both]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-PY=${PYTHON:-python}
+source scripts/lanes.sh
 run() {  # tyre layout source-run
-  local out="runs/tyre$1_$2_r4"
-  if [ -f "$out/final/policy.pt" ]; then return; fi
-  if [ -f "$out/checkpoints/model.zip" ]; then
-    $PY train.py --tyre "$1" --layout "$2" --out "$out" --resume --no-progress
-  else
-    $PY train.py --tyre "$1" --layout "$2" --out "$out" --init-from "runs/$3/checkpoints/model.zip" \
-      --timesteps "${TIMESTEPS:-100000}" --learning-rate 3e-4 --eval-freq 1000 --no-progress
-  fi
+  train_cell "runs/tyre$1_$2_r4" "$1" "$2" --init-from "runs/$3/checkpoints/model.zip" \
+    --timesteps "${TIMESTEPS:-100000}" --learning-rate 3e-4 --eval-freq 1000
 }
 lane_a() { run 4 awd tyre4_rwd; run 1 awd tyre1_rwd_r3; run 1 fwd tyre1_rwd_r3; run 3 rwd tyre3_fwd;
            run 4 fwd tyre4_rwd; run 2 rwd tyre2_rwd; run 1 rwd tyre1_awd_r4; }
 lane_b() { run 2 fwd tyre2_rwd; run 3 fwd tyre3_awd_r3; run 2 awd tyre2_rwd; run 4 rwd tyre4_rwd; run 3 awd tyre3_fwd; }
-case "${1:-both}" in
-  a) lane_a ;;
-  b) lane_b ;;
-  both) lane_a > runs/round4_a.log 2>&1 & lane_b > runs/round4_b.log 2>&1 & wait ;;
-esac
+run_lanes round4 "${1:-both}"
