@@ -210,9 +210,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
-        speed, offset, heading, distance = start_conditions(options, self.np_random, self.road.length)
-        self._z[0, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading, ss=distance)
-        self._z[0, STEER] = self._z[0, TORQUE] = 0.0
+        self._z[0] = start_state(options, self.np_random, self.model, self.road)
         self.time = 0.0
         self.path = []
         if self.render_mode is not None:
@@ -330,3 +328,10 @@ def start_conditions(options: dict[str, Any] | None, rng: np.random.Generator,
     if speed < 2 * episode.STALL_SPEED:
         raise ValueError(f"start speed must be >= {2 * episode.STALL_SPEED} m/s, got {speed!r}")
     return speed, offset, heading, distance
+
+
+def start_state(options: dict[str, Any] | None, rng: np.random.Generator, model: Model, road: Road) -> list[float]:
+    """The simulator row of a reset (the 14 states, then steer and torque): the trim state of
+    :func:`start_conditions` at its distance down the road, steer and torque 0."""
+    speed, offset, heading, distance = start_conditions(options, rng, road.length)
+    return trim_state(speed, model, sn=offset, alpha=heading, ss=distance) + [0.0, 0.0]

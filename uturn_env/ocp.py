@@ -665,14 +665,16 @@ def solve_cold(tyre: TyreLike, layout: LayoutLike, *, coarse_mesh: int | float =
     return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
 
 
-def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coarse_mesh: int | float = 30,
+def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coarse_mesh: int | float | None = 30,
                coarse_degree: int = 2, **kwargs: Any) -> OCPResult:
     """Solve a cell from another cell's solution: first on the coarse mesh warm-started from it (IPOPT's default
-    mu_init), then on the requested mesh from that. Measured on this problem: a neighbour's fine optimum used
-    directly as the guess of the fine mesh often costs hundreds of iterations (dry AWD -> dry FWD: 520-690); through
-    the coarse mesh it costs ~60 coarse plus ~35 fine ones. The returned wall_time is the sum of both solves."""
+    mu_init), then on the requested mesh from that; ``coarse_mesh=None`` skips the coarse step. Measured on this
+    problem: which of the two is cheaper depends on the cell and the guess (see :data:`WARM_FROM`); through the coarse
+    mesh is the default. The returned wall_time is the sum of both solves."""
     final = {k: kwargs.pop(k) for k in ("mesh", "degree") if k in kwargs}
     kwargs.pop("warm_start", None)
+    if coarse_mesh is None:
+        return solve(tyre, layout, warm_start=warm_start, **final, **kwargs)
     coarse_options = {"mu_init": 0.1, **(kwargs.pop("ipopt_options", None) or {})}
     coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, warm_start=warm_start,
                    ipopt_options=coarse_options, **kwargs)
@@ -702,23 +704,24 @@ WARM_DIRECT: frozenset[tuple[int, str]] = frozenset({(2, "awd")})
 
 
 def solve_all(cells: Any = CHAIN, *, warm_from: dict[tuple[int, str], tuple[int, str]] | None = None,
-              on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
+              warm_direct: Any = None, on_result: Any = None, **kwargs: Any) -> dict[tuple[int, str], OCPResult]:
     """Solve cells in order, each warm-started (:func:`solve_warm`) from the solved cell ``warm_from`` names
-    (:data:`WARM_FROM` by default; the cells of :data:`WARM_DIRECT` straight on the final mesh), or from the last
-    cell solved when that one is not solved (yet); the first cell,
-    and any cell whose warm solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called
-    after each cell; ``kwargs`` go to :func:`solve`. One NLP build serves all cells (see :func:`solve`)."""
+    (:data:`WARM_FROM` by default; the cells of ``warm_direct``, :data:`WARM_DIRECT` by default, without the coarse
+    step), or from the last cell solved when that one is not solved (yet); the first cell, and any cell whose warm
+    solve fails, is solved with :func:`solve_cold` instead. ``on_result(result)`` is called after each cell;
+    ``kwargs`` go to :func:`solve`. One NLP build serves all cells (see :func:`solve`)."""
     warm_from = WARM_FROM if warm_from is None else warm_from
+    warm_direct = WARM_DIRECT if warm_direct is None else frozenset(warm_direct)
     results: dict[tuple[int, str], OCPResult] = {}
     previous: OCPResult | None = None
     for tyre, layout in cells:
         parent = results.get(warm_from.get((tyre, layout)))  # type: ignore[arg-type]
         guess = parent if parent is not None and parent.success else previous
         result = None
-        if guess is not None and (tyre, layout) in WARM_DIRECT and guess is parent:
-            result = solve(tyre, layout, warm_start=guess, **kwargs)
-        elif guess is not None:
-            result = solve_warm(tyre, layout, guess, **kwargs)
+        if guess is not None:
+            direct = (tyre, layout) in warm_direct and guess is parent
+            skip_coarse: dict[str, Any] = {"coarse_mesh": None} if direct else {}
+            result = solve_warm(tyre, layout, guess, **skip_coarse, **kwargs)
         if result is None or not result.success:
             spent = result.wall_time if result is not None else 0.0
             result = solve_cold(tyre, layout, **kwargs)

@@ -17,8 +17,8 @@ from gymnasium.vector.utils import batch_space
 
 from . import episode
 from .backend import NUMPY
-from .dynamics import ALPHA, BETA, N_SIM, N_STATES, OMEGA, SS, STEER, TORQUE, V, trim_state
-from .env import UTurnEnv, start_conditions
+from .dynamics import ALPHA, BETA, N_SIM, N_STATES, OMEGA, SS, STEER, TORQUE, V
+from .env import UTurnEnv, start_state
 
 
 class UTurnVectorEnv(VectorEnv):
@@ -72,7 +72,6 @@ class UTurnVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(n, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
         self._options: dict[str, Any] | None = None
-        self._start = np.array(trim_state(0.0, self.model) + [0.0, 0.0])
 
     # ------------------------------------------------------------------ API
     @property
@@ -160,9 +159,7 @@ class UTurnVectorEnv(VectorEnv):
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
         for i in index:
-            speed, offset, heading, distance = start_conditions(self._options, self._rngs[i], self.road.length)
-            self._z[i, :N_STATES] = trim_state(speed, self.model, sn=offset, alpha=heading, ss=distance)
-            self._z[i, STEER] = self._z[i, TORQUE] = 0.0
+            self._z[i] = start_state(self._options, self._rngs[i], self.model, self.road)
             self.time[i] = 0.0
             self.steps[i] = 0
 
