@@ -30,6 +30,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                    "(default: agents/sac.toml)")
     p.add_argument("--gradient-steps", type=int, help="gradient steps per batched env step (default: agents/sac.toml)")
     p.add_argument("--target-entropy", type=float, help="SAC entropy target (default: agents/sac.toml)")
+    p.add_argument("--n-steps", type=int, help="n-step returns of the critic targets (default: agents/sac.toml, 1)")
+    p.add_argument("--gamma", type=float, help="discount factor per control step (default: agents/sac.toml)")
+    p.add_argument("--noise-std", type=float, help="std of extra temporally correlated exploration noise on the "
+                   "actions (default: agents/sac.toml, 0 = SAC's own noise only)")
+    p.add_argument("--noise-time", type=float, metavar="S", help="correlation time [s] of that noise (default 0.3)")
+    p.add_argument("--crash-penalty", type=float, metavar="S",
+                   help="reward penalty [s] for leaving the road, stalling or spinning out (default: agents/sac.toml)")
     p.add_argument("--eval-freq", type=int, help="env steps between deterministic evaluations")
     p.add_argument("--checkpoint-freq", type=int, help="env steps between checkpoints")
     p.add_argument("--threads", type=int, help="torch threads (default 1)")
@@ -59,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
             "timesteps": args.timesteps, "seed": args.seed, "n_envs": args.n_envs, "device": args.device,
             "gradient_steps": args.gradient_steps, "learning_rate": args.learning_rate,
             "learning_starts": args.learning_starts,
-            "target_entropy": args.target_entropy,
+            "target_entropy": args.target_entropy, "n_steps": args.n_steps, "gamma": args.gamma,
+            "crash_penalty": args.crash_penalty, "noise_std": args.noise_std, "noise_time": args.noise_time,
             "eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "threads": args.threads,
             "init_from": args.init_from, "start_distance_noise": args.start_spread,
             "start_speed_noise": args.start_speed_noise, "demo_episodes": args.demo_episodes,

@@ -33,6 +33,7 @@ class TrainConfig:
     buffer_size: int = 300000
     batch_size: int = 256
     gamma: float = 0.99
+    n_steps: int = 1  # n-step returns in the critic targets (SB3's NStepReplayBuffer when > 1)
     tau: float = 0.01
     learning_starts: int = 2000
     train_freq: int = 1
@@ -40,6 +41,8 @@ class TrainConfig:
     net_arch: list[int] = field(default_factory=lambda: [128, 128])
     ent_coef: str | float = "auto_0.1"
     target_entropy: float = -2.0
+    noise_std: float = 0.0  # extra correlated exploration noise on the actions (agents.training.CorrelatedNoise)
+    noise_time: float = 0.3  # [s] its correlation time
     control_period: float = 0.05
     progress_weight: float = 1.0
     reference_speed: float = 20.0
@@ -103,13 +106,18 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
     if unknown:
         raise ValueError(f"unknown hyperparameter(s) {unknown} in {path} or the command line; known: {sorted(known)}")
     config = TrainConfig(**merged)
-    for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads"):
+    for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads",
+                 "n_steps"):
         if int(getattr(config, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
     if int(config.demo_episodes) < 0 or int(config.bc_steps) < 0:
         raise ValueError(f"demo_episodes and bc_steps must be >= 0, got {config.demo_episodes!r}, "
                          f"{config.bc_steps!r}")
-    for name in ("start_speed_noise", "start_distance_noise", "demo_action_noise"):
+    if not (isinstance(config.gamma, (int, float)) and 0.0 < config.gamma <= 1.0):
+        raise ValueError(f"gamma must be in (0, 1], got {config.gamma!r}")
+    if not (isinstance(config.noise_time, (int, float)) and config.noise_time > 0):
+        raise ValueError(f"noise_time must be a number > 0 [s], got {config.noise_time!r}")
+    for name in ("start_speed_noise", "start_distance_noise", "demo_action_noise", "crash_penalty", "noise_std"):
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
             raise ValueError(f"{name} must be a number >= 0, got {value!r}")

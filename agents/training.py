@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.vec_env import VecMonitor
 
 from uturn_env import RANDOM_START, UTurnEnv
@@ -143,12 +144,52 @@ def make_env(config: TrainConfig) -> VecMonitor:
     return VecMonitor(vec)
 
 
+class CorrelatedNoise(ActionNoise):
+    """Temporally correlated exploration noise added to SAC's sampled actions: a stationary AR(1) process
+    ``x' = rho x + sqrt(1 - rho^2) std eps`` with ``rho = exp(-control_period / correlation_time)``, restarted
+    (drawn from its stationary law) at every episode start.
+
+    SAC's own Gaussian noise is white from one 0.05 s control step to the next; the actions are steer and torque
+    *rates*, so white noise averages out in the steer angle and the torque and barely moves the car off its current
+    line. Correlated noise explores whole manoeuvres (turning in earlier, braking later) for a fraction of a second.
+    The critics still learn the value of the policy itself: their targets use the policy's own next action."""
+
+    def __init__(self, std: float, correlation_time: float, control_period: float, rng: np.random.Generator) -> None:
+        super().__init__()
+        self.std = float(std)
+        self.rho = math.exp(-control_period / correlation_time)
+        self.rng = rng
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = self.rng.normal(0.0, self.std, 2)
+
+    def __call__(self) -> np.ndarray:
+        self.x = self.rho * self.x + math.sqrt(1.0 - self.rho**2) * self.std * self.rng.normal(size=2)
+        return self.x.astype(np.float32)
+
+
+def make_noise(config: TrainConfig) -> VectorizedActionNoise | None:
+    """The run's extra exploration noise (``noise_std`` > 0), one process per car of the batched env."""
+    if not config.noise_std:
+        return None
+    base = CorrelatedNoise(config.noise_std, config.noise_time, config.control_period, np.random.default_rng(0))
+    noise = VectorizedActionNoise(base, config.n_envs)
+    for car, process in enumerate(noise.noises):  # the copies would share one random stream otherwise
+        assert isinstance(process, CorrelatedNoise)
+        process.rng = np.random.default_rng([config.seed, car, 7919])
+        process.reset()
+    return noise
+
+
 def build_model(config: TrainConfig, env: Any, tensorboard: Path | None) -> SAC:
     return SAC(
         "MlpPolicy", env, learning_rate=config.learning_rate, buffer_size=config.buffer_size,
         batch_size=config.batch_size, gamma=config.gamma, tau=config.tau, learning_starts=config.learning_starts,
-        train_freq=config.train_freq, gradient_steps=config.gradient_steps, ent_coef=config.ent_coef,
-        target_entropy=config.target_entropy, policy_kwargs={"net_arch": list(config.net_arch)},
+        train_freq=config.train_freq, gradient_steps=config.gradient_steps, n_steps=config.n_steps,
+        ent_coef=config.ent_coef,
+        target_entropy=config.target_entropy, action_noise=make_noise(config),
+        policy_kwargs={"net_arch": list(config.net_arch)},
         tensorboard_log=str(tensorboard) if tensorboard else None, seed=config.seed, device=config.device,
         verbose=0,
     )
@@ -171,6 +212,7 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
         config = saved if config.timesteps == saved.timesteps else type(saved)(**{**saved.__dict__,
                                                                                   "timesteps": config.timesteps})
         model = SAC.load(ckpt / "model.zip", env=env, device=config.device)
+        model.action_noise = make_noise(config)
         model.load_replay_buffer(ckpt / "replay_buffer.pkl")
         best_score = json.loads((ckpt / "state.json").read_text())["best_score"]
         buffer = model.replay_buffer

@@ -74,6 +74,13 @@ def test_config_resolution():
     assert resolve(1, "awd").timesteps == 80000 and resolve(1, "awd").n_envs == 4
     with pytest.raises(ValueError, match="unknown hyperparameter"):
         resolve(1, "awd", {"learning_rat": 1.0})
+    assert resolve(1, "awd", {"n_steps": 5}).n_steps == 5 and resolve(1, "awd").n_steps == 1
+    with pytest.raises(ValueError, match="n_steps must be >= 1, got 0"):
+        resolve(1, "awd", {"n_steps": 0})
+    with pytest.raises(ValueError, match=r"gamma must be in \(0, 1\], got 1.5"):
+        resolve(1, "awd", {"gamma": 1.5})
+    with pytest.raises(ValueError, match="crash_penalty must be a number >= 0, got -1"):
+        resolve(1, "awd", {"crash_penalty": -1.0})
 
 
 def test_corrupt_model_file_gives_clear_error(tmp_path):
