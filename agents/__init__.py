@@ -53,9 +53,10 @@ class SACDriver:
         return action
 
 
-#: Shipped driver families: "sac" (pure RL, the default drivers) and "sac-demo" (the OCP-assisted variant,
-#: started from demonstrations of the optimum, see agents.demos), in models/ and models/sac-demo/.
-VARIANTS = ("sac", "sac-demo")
+#: Shipped driver families: "sac" (pure RL, the default drivers), "sac-es" (pure RL: the SAC drivers fine-tuned by
+#: evolution strategies on the manoeuvre time, see agents.finetune) and "sac-demo" (the OCP-assisted variant,
+#: started from demonstrations of the optimum, see agents.demos), in models/, models/sac-es/ and models/sac-demo/.
+VARIANTS = ("sac", "sac-es", "sac-demo")
 
 
 def model_folder(tyre: int, layout: str, variant: str = "sac") -> Path:

@@ -18,8 +18,51 @@ from . import MODELS
 from .config import load_config, write_atomic
 
 
+def run_variant(run_dir: Path, which: str = "best") -> str:
+    """The driver family a run belongs to: "sac-es" for an ES fine-tuning (agents.finetune), else its config's."""
+    if (Path(run_dir) / "finetune.json").exists():
+        return "sac-es"
+    return load_config(Path(run_dir) / which / "config.json").variant
+
+
+def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
+    """Ship an ES fine-tuning run (agents.finetune) to models/sac-es/tyre<T>_<layout>/."""
+    settings = json.loads((run_dir / "finetune.json").read_text())
+    source = run_dir / "best"
+    config = load_config(source / "config.json")
+    result = json.loads((source / "result.json").read_text())
+    target = models / "sac-es" / f"tyre{config.tyre}_{config.layout}"
+    target.mkdir(parents=True, exist_ok=True)
+    for name in ("policy.pt", "config.json", "result.json"):
+        shutil.copyfile(source / name, target / name)
+    shutil.copyfile(run_dir / "es.csv", target / "es.csv")
+    source_meta_file = Path(settings["source"]) / "meta.json"
+    source_meta = json.loads(source_meta_file.read_text()) if source_meta_file.exists() else {}
+    command = (f"python -m agents.finetune --tyre {config.tyre} --layout {config.layout} --from {settings['source']} "
+               f"--iterations {settings['iterations']} --population {settings['population']} "
+               f"--starts {settings['starts']} --sigma {settings['sigma']:g} --lr {settings['lr']:g} "
+               f"--eval-every {settings['eval_every']} --seed {settings['seed']}")
+    history = list(csv.DictReader((run_dir / "es.csv").open()))
+    meta = {
+        "command": command,
+        "budget_iterations": settings["iterations"],
+        "kept_at_iteration": result.get("iteration"),
+        "episodes_per_iteration": settings["population"] * settings["starts"],
+        "wall_seconds": float(history[-1]["wall_s"]) if history and history[-1]["wall_s"] else None,
+        "variant": "sac-es",
+        "uses_ocp_data": False,
+        "started_from": settings["source"],
+        "started_from_command": source_meta.get("command"),
+        "machine": "2-core CPU, two fine-tunings in parallel",
+    }
+    write_atomic(target / "meta.json", json.dumps(meta, indent=2))
+    return target
+
+
 def export(run_dir: Path, which: str = "best", models: Path = MODELS) -> Path:
     run_dir = Path(run_dir)
+    if (run_dir / "finetune.json").exists():
+        return export_finetuned(run_dir, models)
     source = run_dir / which
     if not (source / "policy.pt").exists():
         raise FileNotFoundError(f"no {which}/policy.pt in {run_dir}")
@@ -77,7 +120,7 @@ def pick_per_cell(runs: list[Path], which: str = "best") -> list[Path]:
             continue
         config = load_config(Path(run) / which / "config.json")
         value = score(json.loads(result_file.read_text()))
-        key = (config.variant, config.tyre, config.layout)
+        key = (run_variant(Path(run), which), config.tyre, config.layout)
         if key not in best or value > best[key][0]:
             best[key] = (value, Path(run))
     return [run for _, run in sorted(best.values(), key=lambda item: str(item[1]))]

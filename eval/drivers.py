@@ -13,6 +13,8 @@ Built-in sources (``--drivers``):
                    (:class:`uturn_env.ocp.ReplayDriver`)
 ``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
 ``sac``            the shipped SAC driver of the cell (``models/tyre{T}_{layout}/``, :func:`agents.load`)
+``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``models/sac-es/``,
+                   :mod:`agents.finetune`; pure RL too)
 ``run:<name>``     a training run's best checkpoint ``runs/<name>/best/``, in the cell it was trained on
 ``runs``           all of ``runs/*/best``
 =================  ======================================================================================
@@ -49,7 +51,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs"
-BUILTIN_NAMES = ("ocp", "reference", "sac", "runs")
+BUILTIN_NAMES = ("ocp", "reference", "sac", "sac-es", "runs")
 SB3_ALGOS = ("SAC", "TD3", "PPO", "DDPG", "A2C")
 
 Driver = Callable[[np.ndarray], Any]
@@ -96,13 +98,16 @@ def _reference_driver(tyre: int, layout: str) -> Driver:
     return PathFollower(tyre=tyre)
 
 
-def _sac_driver(tyre: int, layout: str) -> Driver | None:
-    import agents
+def _shipped_driver(variant: str) -> Factory:
+    def make(tyre: int, layout: str) -> Driver | None:
+        import agents
 
-    try:
-        return agents.load(tyre, layout)
-    except FileNotFoundError:
-        return None
+        try:
+            return agents.load(tyre, layout, variant=variant)
+        except FileNotFoundError:
+            return None
+
+    return make
 
 
 def run_cell(folder: Path) -> tuple[int, str]:
@@ -138,7 +143,8 @@ def discover_runs(runs_dir: Path = RUNS) -> list[DriverSource]:
 
 
 def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -> list[DriverSource]:
-    """The built-in sources by name (see the module docstring); None: all of them (ocp, reference, sac, runs)."""
+    """The built-in sources by name (see the module docstring); None: all of them (ocp, reference, sac, sac-es,
+    runs)."""
     names = list(BUILTIN_NAMES) if names is None else [n.strip() for n in names if n.strip()]
     sources: list[DriverSource] = []
     for name in names:
@@ -146,8 +152,8 @@ def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -
             sources.append(DriverSource("ocp", _ocp_driver, kind="ocp"))
         elif name == "reference":
             sources.append(DriverSource("reference", _reference_driver, kind="reference"))
-        elif name == "sac":
-            sources.append(DriverSource("sac", _sac_driver, kind="sac"))
+        elif name in ("sac", "sac-es"):
+            sources.append(DriverSource(name, _shipped_driver(name), kind="sac"))
         elif name == "runs":
             sources.extend(discover_runs(runs_dir))
         elif name.startswith("run:"):

@@ -5,7 +5,8 @@
     python -m eval.leaderboard --driver my_model.zip --algo TD3 --driver mine=my_pkg.drivers:make
     python -m eval.leaderboard --out /tmp/board --no-figures
 
-Drivers: see :mod:`eval.drivers` (built-ins ``ocp``, ``reference``, ``sac``, ``run:<name>``, ``runs``; plug-ins
+Drivers: see :mod:`eval.drivers` (built-ins ``ocp``, ``reference``, ``sac``, ``sac-es``, ``run:<name>``, ``runs``;
+plug-ins
 ``--driver path.zip`` and ``--driver package.module:function``).
 
 Per driver and cell, the same fixed, seeded test for everyone (re-running reproduces every number):
@@ -270,12 +271,12 @@ def to_markdown(results: Sequence[CellResult]) -> str:
     return "\n".join(lines)
 
 
-SUMMARY_DRIVERS = ("sac", "reference", "ocp")
+SUMMARY_DRIVERS = ("sac-es", "sac", "reference", "ocp")
 
 
 def summary_markdown(results: Sequence[CellResult]) -> list[str]:
-    """One line per cell: optimum, paper, and time / gap / random-start finish rate of the shipped SAC driver, the
-    reference driver and the open-loop OCP replay (the rows of the same names below)."""
+    """One line per cell: optimum, paper, and time / gap / random-start finish rate of the shipped ES-fine-tuned and
+    SAC drivers, the reference driver and the open-loop OCP replay (the rows of the same names below)."""
     lines = ["## Summary", "", "Nominal time [s] (gap to the optimum [%]; finished randomised starts) per cell.", "",
              "| cell | optimum [s] | paper [s] | " + " | ".join(SUMMARY_DRIVERS) + " |",
              "|---|---:|---:|" + "---:|" * len(SUMMARY_DRIVERS)]
@@ -408,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cells", default="all", help="comma-separated cells TYRE-LAYOUT, e.g. 4-awd,1-fwd "
                         "(default: all 12)")
     parser.add_argument("--drivers", default=None, help="comma-separated built-in drivers: ocp, reference, sac, "
-                        "run:<name>, runs (default: all; 'none' for plug-ins only)")
+                        "sac-es, run:<name>, runs (default: all; 'none' for plug-ins only)")
     parser.add_argument("--driver", action="append", default=[], metavar="[LABEL=]SPEC",
                         help="plug-in driver, repeatable: path/to/model.zip (stable-baselines3) or "
                         "package.module:function (a driver obs -> action, or a factory (tyre, layout) -> driver)")

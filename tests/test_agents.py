@@ -149,3 +149,71 @@ def test_demo_variant_is_labelled_and_shipped_apart(tmp_path):
     assert "--demo-episodes 2" in meta["command"] and "--learning-starts 0" in meta["command"]
     with pytest.raises(ValueError, match="unknown driver variant"):
         agents.model_folder(4, "fwd", "ppo")
+
+
+SHIPPED_ES = [cell for cell in CELLS if agents.model_folder(*cell, variant="sac-es").exists()]
+
+
+@pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
+def test_shipped_es_driver_reproduces_its_recorded_time(tyre, layout):
+    driver = agents.load(tyre, layout, variant="sac-es")
+    assert driver.meta["variant"] == "sac-es" and driver.meta["uses_ocp_data"] is False
+    episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
+    assert episode.finished and episode.time == pytest.approx(driver.meta["time"], rel=0.01)
+
+
+def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env_times():
+    import torch
+
+    from agents.finetune import ActorVector, population_costs
+    from uturn_env import RANDOM_START
+    from uturn_env.vector import UTurnVectorEnv
+
+    driver = agents.load(1, "fwd")
+    state = driver.policy.actor.state_dict()
+    vector = ActorVector(state)
+    theta = vector.flatten(state)
+    assert vector.size == 27 * 128 + 128 + 128 * 128 + 128 + 128 * 2 + 2
+    obs = np.random.default_rng(0).uniform(-1, 1, (7, 27)).astype(np.float32)
+    expected, _ = driver.policy.predict(obs, deterministic=True)
+    assert np.allclose(vector.actions(theta[None], obs[None].astype(np.float64))[0], expected, atol=1e-5)
+    back = vector.state_dict(theta)
+    assert all(torch.allclose(back[k], state[k]) for k in state)
+    # two candidates (the actor, and one with a broken output layer), two randomised starts
+    broken = theta.copy()
+    broken[-2:] = [5.0, -5.0]  # mu bias: steer hard left, brake: never finishes
+    vec = UTurnVectorEnv(4, **driver.config.env_kwargs())
+    costs, finished = population_costs(vec, vector, np.stack([theta, broken]), [11, 12])
+    env = UTurnEnv(**driver.config.env_kwargs())
+    for k, seed in enumerate([11, 12]):
+        single = rollout(env, driver, seed=seed, options=RANDOM_START)
+        assert finished[0, k] and costs[0, k] == pytest.approx(single.time, rel=1e-3)
+    assert not finished[1].any() and np.all((costs[1] >= 20.0) & (costs[1] <= 30.0))
+
+
+def test_finetune_writes_a_loadable_driver_resumes_and_ships_apart(tmp_path):
+    from agents.export import export
+    from agents.finetune import finetune
+
+    out = tmp_path / "es"
+    kwargs = {"iterations": 2, "population": 4, "starts": 2, "eval_every": 1, "eval_starts": 2, "log": lambda _: None}
+    first = finetune(4, "fwd", out, **kwargs)
+    assert first["finish_rate"] == 1.0 and (out / "best" / "policy.pt").exists()
+    rows = (out / "es.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
+    finetune(4, "fwd", out, **{**kwargs, "iterations": 3}, resume=True)
+    assert (out / "es.csv").read_text().splitlines()[-1].split(",")[0] == "3"
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        finetune(4, "fwd", out, **kwargs)
+    with pytest.raises(ValueError, match="population must be even"):
+        finetune(4, "fwd", tmp_path / "odd", **{**kwargs, "population": 3})
+    with pytest.raises(ValueError, match="sigma must be a number > 0"):
+        finetune(4, "fwd", tmp_path / "sig", **{**kwargs, "sigma": -1.0})
+    target = export(out, models=tmp_path / "models")
+    assert target == tmp_path / "models" / "sac-es" / "tyre4_fwd"
+    meta = json.loads((target / "meta.json").read_text())
+    assert meta["variant"] == "sac-es" and meta["uses_ocp_data"] is False
+    assert "python -m agents.finetune --tyre 4 --layout fwd --from models/tyre4_fwd" in meta["command"]
+    loaded = agents.SACDriver(target)
+    episode = rollout(UTurnEnv(**loaded.config.env_kwargs()), loaded, seed=0)
+    assert episode.finished
