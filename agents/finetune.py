@@ -166,7 +166,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
     from .training import PolicyDriver, evaluate, score
 
     out = Path(out)
-    settings = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
+    settings: dict[str, Any] = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
                 "iterations": iterations, "population": population, "starts": starts, "sigma": sigma, "lr": lr,
                 "eval_every": eval_every, "eval_starts": eval_starts, "seed": seed}
     for name in ("iterations", "population", "starts", "eval_every", "eval_starts"):
