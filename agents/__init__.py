@@ -53,13 +53,16 @@ class SACDriver:
         return action
 
 
-#: Shipped driver families: "sac" (pure RL, the default drivers), "sac-es" (pure RL: the SAC drivers fine-tuned by
-#: evolution strategies on the manoeuvre time, see agents.finetune) and "sac-demo" (the OCP-assisted variant,
-#: started from demonstrations of the optimum, see agents.demos), in models/, models/sac-es/ and models/sac-demo/.
-VARIANTS = ("sac", "sac-es", "sac-demo")
+#: Shipped driver families, all but the last pure RL (no optimal-control data in training):
+#: "sac-es" (the default): the SAC actors fine-tuned by evolution strategies on the manoeuvre time
+#: (agents.finetune), in models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in models/;
+#: "sac-demo": the OCP-assisted variant, started from demonstrations of the optimum (agents.demos), in
+#: models/sac-demo/.
+VARIANTS = ("sac-es", "sac", "sac-demo")
+DEFAULT_VARIANT = "sac-es"
 
 
-def model_folder(tyre: int, layout: str, variant: str = "sac") -> Path:
+def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> Path:
     from uturn_env.params import get_layout, get_tyre
 
     get_tyre(tyre)
@@ -69,9 +72,11 @@ def model_folder(tyre: int, layout: str, variant: str = "sac") -> Path:
     return base / f"tyre{int(tyre)}_{get_layout(layout).name}"
 
 
-def load(tyre: int, layout: str, variant: str = "sac") -> SACDriver:
-    """The shipped driver of a cell: pure-RL SAC (``models/tyre<T>_<layout>/``) or, with ``variant="sac-demo"``,
-    the OCP-assisted one (``models/sac-demo/tyre<T>_<layout>/``)."""
+def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> SACDriver:
+    """The shipped driver of a cell: by default the fine-tuned one (``models/sac-es/tyre<T>_<layout>/``), with
+    ``variant="sac"`` the SAC actor before fine-tuning (``models/tyre<T>_<layout>/``), with ``variant="sac-demo"``
+    the OCP-assisted one (``models/sac-demo/tyre<T>_<layout>/``). Each folder's ``meta.json`` holds the exact
+    command that made it."""
     folder = model_folder(tyre, layout, variant)
     if not folder.exists():
         raise FileNotFoundError(f"no shipped {variant} driver for tyre {tyre}, layout {layout!r} "

@@ -277,7 +277,7 @@ def _line(result: dict[str, Any], tag: str) -> str:
             f"{tag}")
 
 
-def parse(argv: list[str] | None = None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m agents.finetune", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tyre", type=int, required=True, help="road surface 1-4")
@@ -293,11 +293,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations (default 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    return p.parse_args(argv)
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     from uturn_env.params import get_layout, get_tyre
 
     try:
@@ -308,8 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                           population=args.population, starts=args.starts, sigma=args.sigma, lr=args.lr,
                           eval_every=args.eval_every, seed=args.seed, resume=args.resume)
     except (FileExistsError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        parser.error(str(err))  # exit status 2
     print(f"done: kept iteration {result.get('iteration')} ({result.get('time', math.nan):.3f} s) in {out / 'best'}")
     return 0
 

@@ -63,20 +63,29 @@ def report(runs_dir: Path, out: Path) -> str:
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "training.md", text)
+    curves_figure([(r["run"], r["steps"], r["gaps"]) for r in runs], "environment steps of the run",
+                  out / "training_curves.png", marker=".")
+    return text
+
+
+def curves_figure(curves: list[tuple[str, list, list]], xlabel: str, path: Path, marker: str | None = None,
+                  targets: tuple[float, ...] = ()) -> None:
+    """Gap to the optimum [%] (log scale) against ``xlabel``, one line per (label, x, gap); written atomically."""
     fig, ax = plt.subplots(figsize=(9, 5))
-    for r in runs:
-        ax.plot(r["steps"], r["gaps"], marker=".", label=r["run"])
-    ax.set_xlabel("environment steps of the run")
+    for label, x, gaps in curves:
+        ax.plot(x, gaps, marker=marker, label=label)
+    for level in targets:
+        ax.axhline(level, color="k", lw=0.8, ls="--" if level >= 5 else ":")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("gap of the deterministic nominal run to the optimum [%]")
     ax.set_yscale("log")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    tmp = out / ".training_curves.tmp.png"
+    tmp = path.with_name(f".{path.stem}.tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    tmp.replace(out / "training_curves.png")
-    return text
+    tmp.replace(path)
 
 
 def read_finetune(run: Path) -> dict | None:
@@ -113,21 +122,8 @@ def finetune_report(runs_dir: Path, out: Path) -> str:
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "finetune.md", text)
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for r in runs:
-        ax.plot(r["iterations"], r["gaps"], label=r["run"])
-    ax.axhline(5.0, color="k", lw=0.8, ls="--")
-    ax.axhline(2.0, color="k", lw=0.8, ls=":")
-    ax.set_xlabel("ES iteration")
-    ax.set_ylabel("gap of the nominal run to the optimum [%]")
-    ax.set_yscale("log")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    tmp = out / ".finetune_curves.tmp.png"
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out / "finetune_curves.png")
+    curves_figure([(r["run"], r["iterations"], r["gaps"]) for r in runs], "ES iteration",
+                  out / "finetune_curves.png", targets=(5.0, 2.0))
     return text
 
 

@@ -94,12 +94,12 @@ def test_corrupt_model_file_gives_clear_error(tmp_path):
         agents.SACDriver(tmp_path)
 
 
-SHIPPED = [cell for cell in CELLS if agents.model_folder(*cell).exists()]
+SHIPPED = [cell for cell in CELLS if agents.model_folder(*cell, variant="sac").exists()]
 
 
 @pytest.mark.parametrize("tyre,layout", SHIPPED)
 def test_shipped_driver_reproduces_its_recorded_time(tyre, layout):
-    driver = agents.load(tyre, layout)
+    driver = agents.load(tyre, layout, variant="sac")
     recorded = driver.meta["time"]
     episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
     if np.isnan(recorded):
@@ -156,10 +156,19 @@ SHIPPED_ES = [cell for cell in CELLS if agents.model_folder(*cell, variant="sac-
 
 @pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
 def test_shipped_es_driver_reproduces_its_recorded_time(tyre, layout):
-    driver = agents.load(tyre, layout, variant="sac-es")
+    driver = agents.load(tyre, layout)  # the default variant
     assert driver.meta["variant"] == "sac-es" and driver.meta["uses_ocp_data"] is False
     episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
     assert episode.finished and episode.time == pytest.approx(driver.meta["time"], rel=0.01)
+    # the issue's target: within 5 % of the cell's OCP optimum, and every evaluation start finished
+    from uturn_env.ocp import load_optimum
+
+    assert episode.time <= 1.05 * load_optimum(tyre, layout).manoeuvre_time
+    assert driver.meta["finish_rate"] == 1.0
+
+
+def test_every_cell_ships_both_pure_rl_driver_families():
+    assert SHIPPED == list(CELLS) and SHIPPED_ES == list(CELLS)
 
 
 def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env_times():
@@ -169,7 +178,7 @@ def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env
     from uturn_env import RANDOM_START
     from uturn_env.vector import UTurnVectorEnv
 
-    driver = agents.load(1, "fwd")
+    driver = agents.load(1, "fwd", variant="sac")
     state = driver.policy.actor.state_dict()
     vector = ActorVector(state)
     theta = vector.flatten(state)
@@ -217,3 +226,6 @@ def test_finetune_writes_a_loadable_driver_resumes_and_ships_apart(tmp_path):
     loaded = agents.SACDriver(target)
     episode = rollout(UTurnEnv(**loaded.config.env_kwargs()), loaded, seed=0)
     assert episode.finished
+    bad = subprocess.run([sys.executable, "-m", "agents.finetune", "--tyre", "9", "--layout", "awd"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown tyre 9" in bad.stderr
