@@ -25,6 +25,14 @@ def run_variant(run_dir: Path, which: str = "best") -> str:
     return load_config(Path(run_dir) / which / "config.json").variant
 
 
+def repo_relative(path: Path) -> Path:
+    """``path`` relative to the repository when inside it (recorded commands then work on any clone)."""
+    try:
+        return path.resolve().relative_to(MODELS.parent)
+    except ValueError:
+        return path
+
+
 def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
     """Ship an ES fine-tuning run (agents.finetune) to models/sac-es/tyre<T>_<layout>/."""
     settings = json.loads((run_dir / "finetune.json").read_text())
@@ -38,20 +46,24 @@ def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
     shutil.copyfile(run_dir / "es.csv", target / "es.csv")
     source_meta_file = Path(settings["source"]) / "meta.json"
     source_meta = json.loads(source_meta_file.read_text()) if source_meta_file.exists() else {}
-    command = (f"python -m agents.finetune --tyre {config.tyre} --layout {config.layout} --from {settings['source']} "
+    started_from = repo_relative(Path(settings["source"]))
+    command = (f"python -m agents.finetune --tyre {config.tyre} --layout {config.layout} --from {started_from} "
                f"--iterations {settings['iterations']} --population {settings['population']} "
                f"--starts {settings['starts']} --sigma {settings['sigma']:g} --lr {settings['lr']:g} "
                f"--eval-every {settings['eval_every']} --seed {settings['seed']}")
     history = list(csv.DictReader((run_dir / "es.csv").open()))
+    walls = [float(r["wall_s"]) for r in history if r["wall_s"]]
+    # wall_s counts from the start of each process: sum the segments of a run that was resumed
+    wall = sum(a for a, b in zip(walls, walls[1:] + [-1.0]) if b < a) if walls else None
     meta = {
         "command": command,
         "budget_iterations": settings["iterations"],
         "kept_at_iteration": result.get("iteration"),
         "episodes_per_iteration": settings["population"] * settings["starts"],
-        "wall_seconds": float(history[-1]["wall_s"]) if history and history[-1]["wall_s"] else None,
+        "wall_seconds": wall,
         "variant": "sac-es",
         "uses_ocp_data": False,
-        "started_from": settings["source"],
+        "started_from": str(started_from),
         "started_from_command": source_meta.get("command"),
         "machine": "2-core CPU, two fine-tunings in parallel",
     }

@@ -149,13 +149,10 @@ class Adam:
 def source_folder(tyre: int, layout: str, source: str | None) -> Path:
     """The driver folder a fine-tuning starts from (default: the shipped SAC driver), relative to the repository
     when inside it (so that the recorded command works on any clone)."""
-    from . import MODELS, model_folder
+    from . import model_folder
+    from .export import repo_relative
 
-    folder = Path(source) if source else model_folder(tyre, layout, "sac")
-    try:
-        return folder.resolve().relative_to(MODELS.parent)
-    except ValueError:
-        return folder
+    return repo_relative(Path(source) if source else model_folder(tyre, layout, "sac"))
 
 
 def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, iterations: int = 300,
@@ -193,11 +190,12 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
     vector = ActorVector(actor_module.state_dict())
     theta = vector.flatten(actor_module.state_dict())
     adam = Adam(vector.size, settings["lr"])
-    start_iteration, best_score, best_result = 0, -math.inf, None
+    start_iteration, best_score, best_result, wall_before = 0, -math.inf, None, 0.0
     if resume:
         with np.load(state_file) as data:
             theta, adam.m, adam.v = data["theta"], data["m"], data["v"]
             adam.t, start_iteration, best_score = int(data["t"]), int(data["iteration"]), float(data["best_score"])
+            wall_before = float(data["wall"]) if "wall" in data else 0.0
         best_result = json.loads((out / "best" / "result.json").read_text()) if (out / "best").exists() else None
         log(f"resuming {out} at iteration {start_iteration}")
     out.mkdir(parents=True, exist_ok=True)
@@ -211,7 +209,8 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
 
     def checkpoint(iteration: int) -> None:
         buffer = io.BytesIO()
-        np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration, best_score=best_score)
+        np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration, best_score=best_score,
+                 wall=wall_before + time.perf_counter() - t0)
         write_atomic(state_file, buffer.getvalue())
 
     if start_iteration == 0:
@@ -235,7 +234,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
         if (iteration + 1) % settings["eval_every"] == 0 or iteration + 1 == settings["iterations"]:
             result = evaluate_theta(theta)
             result.update(iteration=iteration + 1, es_cost=float(mean_cost.mean()),
-                          es_finished=float(finished.mean()), wall_s=round(time.perf_counter() - t0, 1))
+                          es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1))
             tag = ""
             if score(result) > best_score:
                 best_score, best_result, tag = score(result), result, "*best*"
