@@ -35,6 +35,8 @@ def repo_relative(path: Path) -> Path:
 
 def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
     """Ship an ES fine-tuning run (agents.finetune) to models/sac-es/tyre<T>_<layout>/."""
+    from .finetune import wall_seconds
+
     settings = json.loads((run_dir / "finetune.json").read_text())
     source = run_dir / "best"
     config = load_config(source / "config.json")
@@ -52,15 +54,12 @@ def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
                f"--starts {settings['starts']} --sigma {settings['sigma']:g} --lr {settings['lr']:g} "
                f"--eval-every {settings['eval_every']} --seed {settings['seed']}")
     history = list(csv.DictReader((run_dir / "es.csv").open()))
-    walls = [float(r["wall_s"]) for r in history if r["wall_s"]]
-    # wall_s counts from the start of each process: sum the segments of a run that was resumed
-    wall = sum(a for a, b in zip(walls, walls[1:] + [-1.0]) if b < a) if walls else None
     meta = {
         "command": command,
         "budget_iterations": settings["iterations"],
         "kept_at_iteration": result.get("iteration"),
         "episodes_per_iteration": settings["population"] * settings["starts"],
-        "wall_seconds": wall,
+        "wall_seconds": wall_seconds(history),
         "variant": "sac-es",
         "uses_ocp_data": False,
         "started_from": str(started_from),

@@ -260,6 +260,15 @@ HISTORY_FIELDS = ("iteration", "time", "gap_percent", "finish_rate", "exit_speed
                   "termination", "es_cost", "es_finished", "wall_s")
 
 
+def wall_seconds(history: list[dict[str, str]]) -> float | None:
+    """Total wall time [s] of a run from its es.csv rows. Runs written before the wall time was carried over a
+    resume restart the count in each process: their segments are summed."""
+    walls = [float(r["wall_s"]) for r in history if r.get("wall_s")]
+    if not walls:
+        return None
+    return sum(a for a, b in zip(walls, walls[1:] + [-1.0]) if b < a)
+
+
 def _history(out: Path, result: dict[str, Any]) -> None:
     path = out / "es.csv"
     new = not path.exists()

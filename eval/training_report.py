@@ -25,6 +25,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from agents.config import load_config, write_atomic  # noqa: E402
+from agents.export import repo_relative  # noqa: E402
+from agents.finetune import wall_seconds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -100,7 +102,7 @@ def read_finetune(run: Path) -> dict | None:
             for r in rows]
     finite = [(g, i) for g, i in zip(gaps, iterations) if math.isfinite(g)]
     return {"run": run.name, "settings": settings, "iterations": iterations, "gaps": gaps,
-            "wall_s": float(rows[-1]["wall_s"] or 0.0), "start_gap": float(rows[0]["gap_percent"]),
+            "wall_s": wall_seconds(rows) or 0.0, "start_gap": float(rows[0]["gap_percent"]),
             "best": min(finite) if finite else None}
 
 
@@ -116,7 +118,8 @@ def finetune_report(runs_dir: Path, out: Path) -> str:
     for r in runs:
         s = r["settings"]
         best = r["best"]
-        lines.append(f"| {r['run']} | {s['tyre']}-{s['layout']} | {s['source']} | {s['population']} x {s['starts']} | "
+        source = repo_relative(Path(s["source"]))
+        lines.append(f"| {r['run']} | {s['tyre']}-{s['layout']} | {source} | {s['population']} x {s['starts']} | "
                      f"{s['sigma']:g} | {s['lr']:g} | {r['iterations'][-1]} | {r['wall_s'] / 60:.1f} | "
                      f"{r['start_gap']:+.1f} | " + (f"{best[0]:+.2f} | {best[1]} |" if best else "- | - |"))
     text = "\n".join(lines) + "\n"
