@@ -71,11 +71,12 @@ def report(runs_dir: Path, out: Path) -> str:
 
 
 def curves_figure(curves: list[tuple[str, list, list]], xlabel: str, path: Path, marker: str | None = None,
-                  targets: tuple[float, ...] = ()) -> None:
-    """Gap to the optimum [%] (log scale) against ``xlabel``, one line per (label, x, gap); written atomically."""
+                  targets: tuple[float, ...] = (), styles: list[dict] | None = None) -> None:
+    """Gap to the optimum [%] (log scale) against ``xlabel``, one line per (label, x, gap) with optional matplotlib
+    ``styles``; written atomically."""
     fig, ax = plt.subplots(figsize=(9, 5))
-    for label, x, gaps in curves:
-        ax.plot(x, gaps, marker=marker, label=label)
+    for i, (label, x, gaps) in enumerate(curves):
+        ax.plot(x, gaps, marker=marker, label=label, **(styles[i] if styles else {}))
     for level in targets:
         ax.axhline(level, color="k", lw=0.8, ls="--" if level >= 5 else ":")
     ax.set_xlabel(xlabel)
@@ -125,8 +126,12 @@ def finetune_report(runs_dir: Path, out: Path) -> str:
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "finetune.md", text)
-    curves_figure([(r["run"], r["iterations"], r["gaps"]) for r in runs], "ES iteration",
-                  out / "finetune_curves.png", targets=(5.0, 2.0))
+    colours = {1: "tab:blue", 2: "tab:green", 3: "tab:orange", 4: "tab:red"}  # by surface
+    dashes = {"awd": "-", "fwd": "--", "rwd": ":"}  # by layout
+    curves_figure([(f"{r['settings']['tyre']}-{r['settings']['layout']}", r["iterations"], r["gaps"]) for r in runs],
+                  "ES iteration", out / "finetune_curves.png", targets=(5.0, 2.0),
+                  styles=[{"color": colours.get(r["settings"]["tyre"], "k"),
+                           "linestyle": dashes.get(r["settings"]["layout"], "-")} for r in runs])
     return text
 
 
