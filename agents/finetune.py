@@ -130,6 +130,14 @@ def centered_ranks(values: np.ndarray) -> np.ndarray:
     return ranks / max(len(values) - 1, 1) - 0.5
 
 
+def es_gradient(eps: np.ndarray, costs: np.ndarray, sigma: float) -> np.ndarray:
+    """Antithetic ES estimate of the gradient of the expected cost: ``eps`` (H, D) the perturbations of the first
+    half of the population (the second half is ``-eps``), ``costs`` (2H,) in that order; centered-rank shaped."""
+    half = len(eps)
+    weights = centered_ranks(costs)
+    return (weights[:half] - weights[half:]) @ eps / (half * sigma)
+
+
 class Adam:
     """Adam on a flat parameter vector (descent on the gradient passed to ``step``)."""
 
@@ -228,9 +236,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
         seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, settings["starts"])]
         costs, finished = population_costs(vec, vector, thetas, seeds)
         mean_cost = costs.mean(axis=1)
-        weights = centered_ranks(mean_cost)
-        grad = (weights[:half] - weights[half:]) @ eps / (half * settings["sigma"])
-        theta = theta + adam.step(grad)
+        theta = theta + adam.step(es_gradient(eps, mean_cost, settings["sigma"]))
         if (iteration + 1) % settings["eval_every"] == 0 or iteration + 1 == settings["iterations"]:
             result = evaluate_theta(theta)
             result.update(iteration=iteration + 1, es_cost=float(mean_cost.mean()),

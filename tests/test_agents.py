@@ -229,3 +229,27 @@ def test_finetune_writes_a_loadable_driver_resumes_and_ships_apart(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "agents.finetune", "--tyre", "9", "--layout", "awd"], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "unknown tyre 9" in bad.stderr
+
+
+def test_es_gradient_and_adam_descend_a_quadratic():
+    from agents.finetune import Adam, centered_ranks, es_gradient
+
+    assert list(centered_ranks(np.array([3.0, 1.0, 2.0]))) == [0.5, -0.5, 0.0]
+    rng = np.random.default_rng(0)
+    scales = np.linspace(0.5, 2.0, 20)
+    target = rng.normal(size=20)
+
+    def cost(x):
+        return ((x - target) ** 2 * scales).sum(axis=-1)
+
+    theta = np.zeros(20)
+    eps = rng.standard_normal((200, 20))
+    grad = es_gradient(eps, cost(np.concatenate([theta + 0.01 * eps, theta - 0.01 * eps])), 0.01)
+    true = 2 * (theta - target) * scales
+    assert grad @ true / np.linalg.norm(grad) / np.linalg.norm(true) > 0.9  # points along the true gradient
+    adam = Adam(20, lr=0.05)
+    for _ in range(300):
+        eps = rng.standard_normal((24, 20))
+        theta = theta + adam.step(es_gradient(eps, cost(np.concatenate([theta + 0.01 * eps, theta - 0.01 * eps])),
+                                              0.01))
+    assert cost(theta) < 0.01 * cost(np.zeros(20))
