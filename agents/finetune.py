@@ -163,7 +163,7 @@ def source_folder(tyre: int, layout: str, source: str | None) -> Path:
     return repo_relative(Path(source) if source else model_folder(tyre, layout, "sac"))
 
 
-def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, iterations: int = 300,
+def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, iterations: int = 1800,
              population: int = 48, starts: int = 6, sigma: float = 0.01, lr: float = 0.001, eval_every: int = 10,
              eval_starts: int = 20, seed: int = 0, resume: bool = False, log: Any = print) -> dict[str, Any]:
     """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring."""
@@ -299,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="source", help="driver folder to start from (default: the shipped SAC driver, "
                    "models/tyre<T>_<layout>)")
     p.add_argument("--out", type=Path, help="run folder (default runs/es_tyre<T>_<layout>)")
-    p.add_argument("--iterations", type=int, default=300, help="ES iterations (default 300)")
+    p.add_argument("--iterations", type=int, default=1800, help="ES iterations (default 1800, the shipped drivers)")
     p.add_argument("--population", type=int, default=48, help="candidates per iteration, even (default 48)")
     p.add_argument("--starts", type=int, default=6, help="randomised starts per candidate (default 6)")
     p.add_argument("--sigma", type=float, default=0.01, help="std of the weight perturbations (default 0.01)")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # ES fine-tuning (agents.finetune) of the 12 shipped SAC drivers into runs/es_tyre<T>_<layout>, two lanes; resumable:
 # a cell whose run exists is resumed (up to ITERATIONS), so re-running the script after a kill continues it.
-# Usage: [ITERATIONS=600] bash scripts/finetune_all.sh [a|b|both]; then python -m agents.export --pick runs/es_*/
+# Usage: [ITERATIONS=1800] bash scripts/finetune_all.sh [a|b|both]; then python -m agents.export --pick runs/es_*/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/lanes.sh
@@ -10,9 +10,9 @@ export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1
 es_cell() {  # tyre layout
   local out="runs/es_tyre$1_$2"
   if [ -f "$out/es_state.npz" ]; then
-    $PY -u -m agents.finetune --tyre "$1" --layout "$2" --out "$out" --iterations "${ITERATIONS:-600}" --resume
+    $PY -u -m agents.finetune --tyre "$1" --layout "$2" --out "$out" --iterations "${ITERATIONS:-1800}" --resume
   else
-    $PY -u -m agents.finetune --tyre "$1" --layout "$2" --out "$out" --iterations "${ITERATIONS:-600}"
+    $PY -u -m agents.finetune --tyre "$1" --layout "$2" --out "$out" --iterations "${ITERATIONS:-1800}"
   fi
 }
 lane_a() { es_cell 1 awd; es_cell 1 rwd; es_cell 2 fwd; es_cell 3 awd; es_cell 3 rwd; es_cell 4 fwd; }
