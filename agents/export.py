@@ -53,6 +53,8 @@ def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:
                f"--iterations {settings['iterations']} --population {settings['population']} "
                f"--starts {settings['starts']} --sigma {settings['sigma']:g} --lr {settings['lr']:g} "
                f"--eval-every {settings['eval_every']} --seed {settings['seed']}")
+    if settings.get("model_spread"):
+        command += f" --model-spread {settings['model_spread']:g}"
     history = list(csv.DictReader((run_dir / "es.csv").open()))
     meta = {
         "command": command,

@@ -35,6 +35,7 @@ import numpy as np
 from uturn_env import RANDOM_START
 from uturn_env.dynamics import SS
 from uturn_env.episode import FINISHED
+from uturn_env.params import Perturbation
 from uturn_env.vector import UTurnVectorEnv
 
 from .config import TrainConfig, write_atomic
@@ -123,6 +124,18 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
     return cost.reshape(p, k), finished.reshape(p, k)
 
 
+def start_groups(starts: int, model_spread: float) -> list[tuple[Perturbation, list[int]]]:
+    """Which model each of the ``starts`` randomised starts of an iteration is driven on: all on the cell's own model,
+    or with ``model_spread`` s > 0 in turn on the nominal model and the four corners mass x (1 +- s), friction D x
+    (1 +- s) (start k on model k mod 5). Returns (model, start indices) per model used."""
+    models = [Perturbation("nominal")]
+    if model_spread:
+        models += [Perturbation(f"m{m:+g}D{d:+g}", mass_scale=1 + m * model_spread, friction_scale=1 + d * model_spread)
+                   for m in (-1, 1) for d in (-1, 1)]
+    groups = [(model, [k for k in range(starts) if k % len(models) == i]) for i, model in enumerate(models)]
+    return [(model, index) for model, index in groups if index]
+
+
 def centered_ranks(values: np.ndarray) -> np.ndarray:
     """Ranks scaled to [-0.5, 0.5] (lowest value -0.5): fitness shaping that ignores the cost scale."""
     ranks = np.empty(len(values))
@@ -165,7 +178,8 @@ def source_folder(tyre: int, layout: str, source: str | None) -> Path:
 
 def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, iterations: int = 1800,
              population: int = 48, starts: int = 6, sigma: float = 0.01, lr: float = 0.001, eval_every: int = 10,
-             eval_starts: int = 20, seed: int = 0, resume: bool = False, log: Any = print) -> dict[str, Any]:
+             eval_starts: int = 20, seed: int = 0, model_spread: float = 0.0, resume: bool = False,
+             log: Any = print) -> dict[str, Any]:
     """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring."""
     from . import SACDriver
     from .training import PolicyDriver, evaluate, score
@@ -173,12 +187,14 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
     out = Path(out)
     settings: dict[str, Any] = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
                 "iterations": iterations, "population": population, "starts": starts, "sigma": sigma, "lr": lr,
-                "eval_every": eval_every, "eval_starts": eval_starts, "seed": seed}
+                "eval_every": eval_every, "eval_starts": eval_starts, "seed": seed, "model_spread": model_spread}
     for name in ("iterations", "population", "starts", "eval_every", "eval_starts"):
         if isinstance(settings[name], bool) or not isinstance(settings[name], int) or settings[name] < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {settings[name]!r}")
     if population % 2:
         raise ValueError(f"population must be even (antithetic pairs), got {population}")
+    if not (isinstance(model_spread, (int, float)) and 0.0 <= model_spread < 0.5):
+        raise ValueError(f"model_spread must be a number in [0, 0.5), got {model_spread!r}")
     for name in ("sigma", "lr"):
         if not (isinstance(settings[name], (int, float)) and math.isfinite(settings[name]) and settings[name] > 0):
             raise ValueError(f"{name} must be a number > 0, got {settings[name]!r}")
@@ -209,7 +225,10 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "finetune.json", json.dumps(settings, indent=2))
     half = settings["population"] // 2
-    vec = UTurnVectorEnv(settings["population"] * settings["starts"], **config.env_kwargs())
+    groups = start_groups(settings["starts"], float(settings.get("model_spread", 0.0)))
+    vecs = [UTurnVectorEnv(settings["population"] * len(index),
+                           **{**config.env_kwargs(), **perturbation.env_kwargs(config.tyre)})
+            for perturbation, index in groups]
 
     def evaluate_theta(vector_theta: np.ndarray) -> dict[str, Any]:
         actor_module.load_state_dict(vector.state_dict(vector_theta))
@@ -234,7 +253,10 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
         eps = rng.standard_normal((half, vector.size))
         thetas = np.concatenate([theta + settings["sigma"] * eps, theta - settings["sigma"] * eps])
         seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, settings["starts"])]
-        costs, finished = population_costs(vec, vector, thetas, seeds)
+        costs = np.zeros((len(thetas), len(seeds)))
+        finished = np.zeros((len(thetas), len(seeds)), dtype=bool)
+        for vec, (_, index) in zip(vecs, groups):
+            costs[:, index], finished[:, index] = population_costs(vec, vector, thetas, [seeds[k] for k in index])
         mean_cost = costs.mean(axis=1)
         theta = theta + adam.step(es_gradient(eps, mean_cost, settings["sigma"]))
         if (iteration + 1) % settings["eval_every"] == 0 or iteration + 1 == settings["iterations"]:
@@ -306,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.001, help="Adam step size (default 0.001)")
     p.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations (default 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--model-spread", type=float, default=0.0, metavar="S",
+                   help="also drive the randomised starts on models with mass and tyre friction scaled by 1 +- S "
+                        "(robustness; default 0: the cell's own model only)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     return p
 
@@ -321,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         out = args.out or Path("runs") / f"es_tyre{args.tyre}_{layout}"
         result = finetune(args.tyre, layout, out, source=args.source, iterations=args.iterations,
                           population=args.population, starts=args.starts, sigma=args.sigma, lr=args.lr,
-                          eval_every=args.eval_every, seed=args.seed, resume=args.resume)
+                          eval_every=args.eval_every, seed=args.seed, model_spread=args.model_spread,
+                          resume=args.resume)
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         parser.error(str(err))  # exit status 2
     print(f"done: kept iteration {result.get('iteration')} ({result.get('time', math.nan):.3f} s) in {out / 'best'}")

@@ -41,29 +41,15 @@ import numpy as np
 
 from agents.config import write_atomic
 from eval.drivers import RUNS, DriverSource, DriverSpecError, resolve_sources
-from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv, Vehicle
+from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
 from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS
+from uturn_env.params import Perturbation
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
 RANDOM_STARTS = tuple(range(20))  # seeds of the randomised starts, the same for every driver
-NOMINAL_MASS = Vehicle().mass  # [kg]
-
-
-@dataclass(frozen=True)
-class Perturbation:
-    """A model the drivers were not tuned for: mass and tyre peak friction D scaled."""
-
-    name: str
-    mass_scale: float = 1.0
-    friction_scale: float = 1.0
-
-    def env_kwargs(self, tyre: int) -> dict[str, Any]:
-        base = TYRES[tyre]
-        return {"tyre": dataclasses.replace(base, D=base.D * self.friction_scale),
-                "vehicle": Vehicle(mass=NOMINAL_MASS * self.mass_scale)}
 
 
 PERTURBATIONS = (Perturbation("mass-10%", mass_scale=0.9), Perturbation("mass+10%", mass_scale=1.1),

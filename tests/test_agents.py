@@ -253,3 +253,21 @@ def test_es_gradient_and_adam_descend_a_quadratic():
         theta = theta + adam.step(es_gradient(eps, cost(np.concatenate([theta + 0.01 * eps, theta - 0.01 * eps])),
                                               0.01))
     assert cost(theta) < 0.01 * cost(np.zeros(20))
+
+
+def test_model_spread_drives_the_starts_on_the_nominal_and_four_corner_models():
+    from agents.finetune import start_groups
+    from uturn_env import TYRES, Vehicle
+
+    assert [(p.name, index) for p, index in start_groups(6, 0.0)] == [("nominal", [0, 1, 2, 3, 4, 5])]
+    groups = start_groups(6, 0.05)
+    assert [index for _, index in groups] == [[0, 5], [1], [2], [3], [4]]
+    scales = sorted((round(p.mass_scale, 6), round(p.friction_scale, 6)) for p, _ in groups[1:])
+    assert scales == [(0.95, 0.95), (0.95, 1.05), (1.05, 0.95), (1.05, 1.05)]
+    kwargs = groups[1][0].env_kwargs(2)
+    assert kwargs["tyre"].D == pytest.approx(0.95 * TYRES[2].D) and kwargs["tyre"].B == TYRES[2].B
+    assert kwargs["vehicle"].mass == pytest.approx(0.95 * Vehicle().mass)
+    from agents.finetune import finetune
+
+    with pytest.raises(ValueError, match="model_spread must be a number in"):
+        finetune(2, "fwd", Path("/nonexistent/x"), model_spread=0.7)

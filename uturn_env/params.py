@@ -8,7 +8,8 @@ another instance (``Tyre(B=..., C=..., D=..., E=...)``, ``Layout("custom", drive
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 
 def _check_finite(obj: object, positive: tuple[str, ...] = (), nonneg: tuple[str, ...] = ()) -> None:
@@ -205,3 +206,19 @@ def make_model(tyre: TyreLike, layout: LayoutLike, vehicle: Vehicle | None = Non
         raise ValueError(f"limits must be a uturn_env.DriverLimits, got {limits!r}")
     return Model(tyre=get_tyre(tyre), layout=get_layout(layout), vehicle=vehicle or Vehicle(),
                  limits=limits or DRIVER_LIMITS)
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """A variation of a cell's model: vehicle mass and tyre peak friction D scaled (the leaderboard's robustness test
+    models, and the optional training models of the ES fine-tuning)."""
+
+    name: str
+    mass_scale: float = 1.0
+    friction_scale: float = 1.0
+
+    def env_kwargs(self, tyre: int) -> dict[str, Any]:
+        """``tyre`` and ``vehicle`` arguments of :class:`uturn_env.UTurnEnv` for this variation of surface ``tyre``."""
+        base = get_tyre(tyre)
+        return {"tyre": replace(base, D=base.D * self.friction_scale),
+                "vehicle": Vehicle(mass=Vehicle().mass * self.mass_scale)}
