@@ -7,8 +7,8 @@ Writes ``<out>/training.md`` (table: cell, start (scratch or transfer), envs, up
 steps, wall time, steps to the first finished evaluation, best deterministic time and its % gap to the optimum) and
 ``<out>/training_curves.png`` (gap against steps, per cell). Also used for the models shipped under ``models/``
 (each holds the eval.csv of the run it came from). The fine-tunings go to ``<out>/finetune.md`` (cell, start,
-population x starts, sigma, step size, model spread, iterations, wall time, start and best gap, iteration of the best) and
-``<out>/finetune_curves.png``.
+population x starts, sigma, step size, model spread, iterations, wall time, start and best gap, iteration of the
+best) and ``<out>/finetune_curves.png``.
 """
 
 from __future__ import annotations
@@ -121,7 +121,8 @@ def finetune_report(runs_dir: Path, out: Path) -> str:
         best = r["best"]
         source = repo_relative(Path(s["source"]))
         lines.append(f"| {r['run']} | {s['tyre']}-{s['layout']} | {source} | {s['population']} x {s['starts']} | "
-                     f"{s['sigma']:g} | {s['lr']:g} | {s.get('model_spread', 0.0):g} | {r['iterations'][-1]} | {r['wall_s'] / 60:.1f} | "
+                     f"{s['sigma']:g} | {s['lr']:g} | {s.get('model_spread', 0.0):g} | {r['iterations'][-1]} | "
+                     f"{r['wall_s'] / 60:.1f} | "
                      f"{r['start_gap']:+.1f} | " + (f"{best[0]:+.2f} | {best[1]} |" if best else "- | - |"))
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
