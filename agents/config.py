@@ -132,6 +132,14 @@ def load_config(path: Path) -> TrainConfig:
         raise ValueError(f"{path} is not a valid training config: {err}") from err
 
 
+def repo_relative(path: Path) -> Path:
+    """``path`` relative to the repository when inside it (recorded commands then work on any clone)."""
+    try:
+        return Path(path).resolve().relative_to(HYPERPARAMS.parents[1])
+    except ValueError:
+        return Path(path)
+
+
 def write_atomic(path: Path, text: str | bytes) -> None:
     """Write a file so that readers never see it half-written (temp file + rename in the same folder)."""
     path = Path(path)

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from . import MODELS
-from .config import load_config, write_atomic
+from .config import load_config, repo_relative, write_atomic
 
 
 def run_variant(run_dir: Path, which: str = "best") -> str:
@@ -23,14 +23,6 @@ def run_variant(run_dir: Path, which: str = "best") -> str:
     if (Path(run_dir) / "finetune.json").exists():
         return "sac-es"
     return load_config(Path(run_dir) / which / "config.json").variant
-
-
-def repo_relative(path: Path) -> Path:
-    """``path`` relative to the repository when inside it (recorded commands then work on any clone)."""
-    try:
-        return path.resolve().relative_to(MODELS.parent)
-    except ValueError:
-        return path
 
 
 def export_finetuned(run_dir: Path, models: Path = MODELS) -> Path:

@@ -1,10 +1,10 @@
 """Evolution-strategies fine-tuning of a trained SAC actor on the manoeuvre time: the ``sac-es`` drivers.
 
-    python -m agents.finetune --tyre 1 --layout awd --iterations 300     # from models/tyre1_awd -> runs/es_tyre1_awd
-    python -m agents.finetune --tyre 1 --layout awd --resume             # continue after a kill
+    python -m agents.finetune --tyre 1 --layout awd            # from models/tyre1_awd -> runs/es_tyre1_awd, 1800 its
+    python -m agents.finetune --tyre 1 --layout awd --resume   # continue after a kill
 
 Why: SAC's critics learn the value of the stochastic policy through a function approximator; the kept actors
-settle 10-15 % above the optimum and keep 1-1.5 m away from every road edge (the optimum uses the full width).
+settle 10-15 % above the optimum and keep 1.4-2.3 m away from every road edge (the optimum uses the full width).
 Here the deterministic actor is improved directly on what the benchmark scores, with no critic in between:
 antithetic evolution strategies (Salimans et al., 2017) over all actor weights, fitness = mean cost over a batch
 of randomised starts (``uturn_env.RANDOM_START``, fresh every iteration, the same for the whole population):
@@ -21,7 +21,6 @@ population runs as one batched env (``uturn_env.UTurnVectorEnv``): one car per (
 from __future__ import annotations
 
 import argparse
-import csv
 import io
 import json
 import math
@@ -38,7 +37,7 @@ from uturn_env.episode import FINISHED
 from uturn_env.params import Perturbation
 from uturn_env.vector import UTurnVectorEnv
 
-from .config import TrainConfig, write_atomic
+from .config import TrainConfig, repo_relative, write_atomic
 
 UNFINISHED_COST = 30.0  # [s] cost of a run that ends before the finish line, minus 10 s * covered share of L
 CHECKPOINT = "es_state.npz"
@@ -90,13 +89,17 @@ class ActorVector:
 
     def actions(self, theta: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions tanh(mu(relu(...))) of P candidates on their K cars each: obs (P, K, n_obs)."""
-        h = obs
-        layers = self.split(theta)
-        for i, (w, b) in enumerate(layers):
-            h = np.matmul(h, np.transpose(w, (0, 2, 1))) + b[:, None, :]
-            if i < len(layers) - 1:
-                h = np.maximum(h, 0.0)
-        return np.tanh(h)
+        return forward(self.split(theta), obs)
+
+
+def forward(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray) -> np.ndarray:
+    """The actor's forward pass on :meth:`ActorVector.split` weights: obs (P, K, n_obs) -> actions (P, K, 2)."""
+    h = obs
+    for i, (w, b) in enumerate(layers):
+        h = np.matmul(h, np.transpose(w, (0, 2, 1))) + b[:, None, :]
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    return np.tanh(h)
 
 
 def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray,
@@ -110,8 +113,9 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
     cost = np.zeros(p * k)
     finished = np.zeros(p * k, dtype=bool)
     active = np.ones(p * k, dtype=bool)
+    layers = actor.split(thetas)  # once per population, not per step
     while active.any():  # the env truncates every run at max_episode_steps
-        act = actor.actions(thetas, obs.reshape(p, k, -1).astype(np.float64)).reshape(p * k, -1)
+        act = forward(layers, obs.reshape(p, k, -1).astype(np.float64)).reshape(p * k, -1)
         obs, _, terminated, truncated, info = vec.step(act.astype(np.float32))
         ended = active & (terminated | truncated)
         ok = ended & (info["termination"] == FINISHED)
@@ -171,7 +175,6 @@ def source_folder(tyre: int, layout: str, source: str | None) -> Path:
     """The driver folder a fine-tuning starts from (default: the shipped SAC driver), relative to the repository
     when inside it (so that the recorded command works on any clone)."""
     from . import model_folder
-    from .export import repo_relative
 
     return repo_relative(Path(source) if source else model_folder(tyre, layout, "sac"))
 
@@ -182,7 +185,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
              log: Any = print) -> dict[str, Any]:
     """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring."""
     from . import SACDriver
-    from .training import PolicyDriver, evaluate, score
+    from .training import PolicyDriver, evaluate, score, write_driver
 
     out = Path(out)
     settings: dict[str, Any] = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
@@ -244,7 +247,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
         best_result = evaluate_theta(theta)
         best_score = score(best_result)
         best_result.update(iteration=0, es_cost=math.nan)
-        save(vector, theta, out / "best", config, best_result)
+        write_driver(out / "best", vector.state_dict(theta), config, best_result)
         _history(out, best_result)
         log(_line(best_result, "start"))
     t0 = time.perf_counter()
@@ -266,22 +269,11 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, it
             tag = ""
             if score(result) > best_score:
                 best_score, best_result, tag = score(result), result, "*best*"
-                save(vector, theta, out / "best", config, result)
+                write_driver(out / "best", vector.state_dict(theta), config, result)
             _history(out, result)
             log(_line(result, tag))
             checkpoint(iteration + 1)
     return best_result or {}
-
-
-def save(vector: ActorVector, theta: np.ndarray, folder: Path, config: TrainConfig, result: dict[str, Any]) -> None:
-    """A driver folder like the SAC training writes (policy.pt, config.json, result.json), with these weights."""
-    import torch
-
-    buffer = io.BytesIO()
-    torch.save(vector.state_dict(theta), buffer)
-    write_atomic(folder / "policy.pt", buffer.getvalue())
-    write_atomic(folder / "config.json", config.to_json())
-    write_atomic(folder / "result.json", json.dumps(result, indent=2, default=float))
 
 
 HISTORY_FIELDS = ("iteration", "time", "gap_percent", "finish_rate", "exit_speed_kmh", "max_drift_deg",
@@ -298,13 +290,9 @@ def wall_seconds(history: list[dict[str, str]]) -> float | None:
 
 
 def _history(out: Path, result: dict[str, Any]) -> None:
-    path = out / "es.csv"
-    new = not path.exists()
-    with path.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=HISTORY_FIELDS, extrasaction="ignore")
-        if new:
-            writer.writeheader()
-        writer.writerow({k: result.get(k, "") for k in HISTORY_FIELDS})
+    from .training import append_history
+
+    append_history(out / "es.csv", {k: result.get(k, "") for k in HISTORY_FIELDS})
 
 
 def _line(result: dict[str, Any], tag: str) -> str:

@@ -117,9 +117,15 @@ def append_history(path: Path, row: dict[str, Any]) -> None:
 
 def save_policy(model: Any, folder: Path, config: TrainConfig, result: dict[str, Any] | None = None) -> None:
     """What inference needs: the policy weights (``policy.pt``) and ``config.json`` (+ ``result.json``)."""
+    write_driver(folder, model.policy.actor.state_dict(), config, result)
+
+
+def write_driver(folder: Path, actor_state: dict[str, Any], config: TrainConfig,
+                 result: dict[str, Any] | None = None) -> None:
+    """A driver folder (what :class:`agents.SACDriver` loads) from an actor state dict, each file atomically."""
     folder.mkdir(parents=True, exist_ok=True)
     buffer = io.BytesIO()
-    torch.save(model.policy.actor.state_dict(), buffer)
+    torch.save(actor_state, buffer)
     write_atomic(folder / "policy.pt", buffer.getvalue())
     write_atomic(folder / "config.json", config.to_json())
     if result is not None:

@@ -24,8 +24,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from agents.config import load_config, write_atomic  # noqa: E402
-from agents.export import repo_relative  # noqa: E402
+from agents.config import load_config, repo_relative, write_atomic  # noqa: E402
 from agents.finetune import wall_seconds  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
