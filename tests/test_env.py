@@ -13,6 +13,8 @@ from uturn_env import RANDOM_START, UTurnEnv, UTurnVectorEnv
 from uturn_env.drivers import PathFollower
 
 CELLS = [(t, lay) for t in (1, 2, 3, 4) for lay in ("fwd", "rwd", "awd")]
+DT, V_REF, PENALTY = 0.05, 20.0, 10.0  # the defaults: control period [s], reference speed [m/s], crash penalty [s]
+U_TURN_LENGTH = 30.0 + 10.0 * math.pi + 30.0  # MODEL.md §7: 30 m straight, 180 deg arc of radius 10 m, 30 m straight
 
 
 @pytest.mark.parametrize("tyre,layout", CELLS)
@@ -33,36 +35,66 @@ def test_registration():
     assert venv.max_episode_steps == uturn_env.MAX_EPISODE_STEPS and venv.model.tyre.name == "wet asphalt"
 
 
-def drive(env, driver, seed=0, options=None):
+def drive(env, driver, seed=0, options=None, states=None):
+    """One episode; the 14 states at the reset and after every step are appended to ``states`` if given."""
     obs, info = env.reset(seed=seed, options=options)
+    if states is not None:
+        states.append(info["state"])
     total, steps = 0.0, 0
     actions = []
     while True:
         action = driver(obs)
         actions.append(action)
         obs, reward, terminated, truncated, info = env.step(action)
+        if states is not None:
+            states.append(info["state"])
         total += reward
         steps += 1
         if terminated or truncated:
             return total, info, np.array(actions)
 
 
+def crossing_time(states, length, dt=DT):
+    """When the car crossed ss = length, by linear interpolation of ss between the two states around it."""
+    ss = np.array([s[11] for s in states])
+    k = int(np.argmax(ss >= length))
+    assert k > 0 and ss[k] >= length > ss[k - 1]
+    return (k - 1) * dt + dt * (length - ss[k - 1]) / (ss[k] - ss[k - 1])
+
+
 def test_finished_return_is_minus_time_plus_constant():
-    env = UTurnEnv(3, "awd")
-    total, info, _ = drive(env, PathFollower(tyre=3))
+    states = []
+    total, info, actions = drive(UTurnEnv(3, "awd"), PathFollower(tyre=3), states=states)
     assert info["termination"] == "finished"
-    constant = env.progress_weight * env.road.length / env.reference_speed
-    assert total == pytest.approx(-info["manoeuvre_time"] + constant, abs=1e-9)
-    assert constant == pytest.approx(4.5708, abs=1e-4)
-    # the finish time is interpolated inside the last step
-    assert 0 < info["manoeuvre_time"] - (info["t"] - 0.05) <= 0.05 + 1e-12
-    assert info["manoeuvre_time"] == pytest.approx(info["t"])
+    finish = crossing_time(states, U_TURN_LENGTH)
+    # the finish time is interpolated inside the last step, not rounded to the step
+    assert (len(actions) - 1) * DT < finish < len(actions) * DT
+    assert info["manoeuvre_time"] == pytest.approx(finish, abs=1e-12)
+    # the time terms sum to -T and the potential-based progress terms telescope to L / v_ref = 4.571 s
+    assert U_TURN_LENGTH / V_REF == pytest.approx(4.5708, abs=1e-4)
+    assert total == pytest.approx(-finish + U_TURN_LENGTH / V_REF, abs=1e-9)
     for key in ("exit_speed", "exit_drift", "exit_yaw_rate", "exit_heading"):
         assert math.isfinite(info[key])
     # without shaping the return is exactly -T
-    env0 = UTurnEnv(3, "awd", progress_weight=0.0)
-    total0, info0, _ = drive(env0, PathFollower(tyre=3))
-    assert total0 == pytest.approx(-info0["manoeuvre_time"], abs=1e-12)
+    states0 = []
+    total0, info0, _ = drive(UTurnEnv(3, "awd", progress_weight=0.0), PathFollower(tyre=3), states=states0)
+    assert total0 == pytest.approx(-crossing_time(states0, U_TURN_LENGTH), abs=1e-12)
+
+
+def test_finish_time_on_a_straight_road():
+    """Coasting down a 10 m straight: ss grows at the speed V (alpha = beta = 0, no curvature), so the finish
+    time lies between 10 m / max V and 10 m / min V (V decays slightly while coasting); the return is
+    -T + 10 m / v_ref."""
+    straight = uturn_env.Road(segments=((10.0, 0.0),))
+    states = []
+    total, info, actions = drive(UTurnEnv(1, "awd", road=straight), lambda obs: np.zeros(2), states=states)
+    assert info["termination"] == "finished" and len(actions) == 14  # 10 m at 55 km/h: 0.6545 s
+    speeds = np.array([s[0] for s in states])
+    assert np.all(np.array([s[[1, 13]] for s in states]) == 0.0)  # straight running
+    assert 10.0 / speeds.max() <= info["manoeuvre_time"] <= 10.0 / speeds.min()
+    assert 10.0 / speeds.max() == pytest.approx(10.0 / (55 / 3.6))
+    assert info["manoeuvre_time"] == pytest.approx(crossing_time(states, 10.0), abs=1e-12)
+    assert total == pytest.approx(-info["manoeuvre_time"] + 10.0 / V_REF, abs=1e-12)
 
 
 def test_halving_the_step_changes_the_finish_time_by_less_than_0p1_percent():
@@ -87,13 +119,17 @@ def test_halving_the_step_changes_the_finish_time_by_less_than_0p1_percent():
 def test_off_road_terminates_with_penalty():
     env = UTurnEnv(1, "awd")
     env.reset(seed=0)
+    total, steps = 0.0, 0
     for _ in range(400):  # full throttle, no steering: leaves the road at the arc
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 1.0]))
+        total, steps = total + reward, steps + 1
         if terminated:
             break
+    # the return: -(time driven) + (distance driven) / v_ref - the penalty
+    assert info["state"][11] < U_TURN_LENGTH
+    assert total == pytest.approx(-steps * DT + info["state"][11] / V_REF - PENALTY, abs=1e-9)
     assert info["termination"] == "off_road"
-    assert info["reward_penalty"] == -env.crash_penalty
-    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"] - env.crash_penalty)
+    assert info["reward_penalty"] == -PENALTY
     # the car is off the road: its front axle is beyond the outer (right) edge or the left one
     s = info["state"]
     front = s[12] + env.model.vehicle.cg_to_front * math.sin(s[13])
@@ -156,10 +192,12 @@ def test_distance_starts_down_the_road():
     ss = np.array([s[11] for s in spread])
     assert ss.min() == 0.0 and ss.max() <= 30.0
     assert 0.4 < np.mean(ss == 0.0) < 0.6  # noise clipped at the start line: about half start there
-    # a reward step from a spread start telescopes from its own distance
+    # the progress reward counts from the start's own distance, not from the start line
+    seed = int(np.argmax(ss > 0.0))
+    env.reset(seed=seed, options={**RANDOM_START, "distance_noise": 30.0})
     _, reward, _, _, info = env.step(np.array([0.0, 0.0], dtype=np.float32))
-    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"])
-    assert info["reward_progress"] == pytest.approx((info["state"][11] - spread[-1][11]) / 20.0, rel=1e-9)
+    assert reward == pytest.approx(-DT + (info["state"][11] - ss[seed]) / V_REF, abs=1e-12)
+    assert 0.7 < info["state"][11] - ss[seed] < 0.85  # one step at about 55 km/h
 
 
 @pytest.mark.parametrize("options,match", [
@@ -231,13 +269,19 @@ def test_rate_limits_and_power_limit():
     assert env2.sim_state[14] == pytest.approx(0.5 * 0.05)
 
 
-def test_info_reward_parts_sum():
+def test_step_reward_is_minus_dt_plus_progress():
     env = UTurnEnv(1, "awd")
     env.reset(seed=0)
     _, reward, _, _, info = env.step(np.array([0.2, 0.5]))
-    assert reward == pytest.approx(info["reward_time"] + info["reward_progress"] + info["reward_penalty"])
-    assert info["reward_time"] == -0.05
-    assert info["reward_progress"] == pytest.approx((info["state"][11]) / env.reference_speed)
+    ss = info["state"][11]
+    assert 0.7 < ss < 0.8  # about 55 km/h x 0.05 s = 0.764 m
+    assert reward == pytest.approx(-DT + ss / V_REF, abs=1e-12)
+    assert info["reward_time"] == -DT and info["reward_penalty"] == 0.0
+    assert info["reward_progress"] == pytest.approx(ss / V_REF, abs=1e-12)
+    weighted = UTurnEnv(1, "awd", progress_weight=2.5, reference_speed=10.0)
+    weighted.reset(seed=0)
+    _, reward, _, _, info = weighted.step(np.array([0.2, 0.5]))
+    assert reward == pytest.approx(-DT + 2.5 * info["state"][11] / 10.0, abs=1e-12)
 
 
 def test_custom_road_without_touching_physics():
@@ -245,9 +289,10 @@ def test_custom_road_without_touching_physics():
 
     chicane = Road(segments=((20.0, 0.0), (10.0, 1 / 15), (10.0, -1 / 15), (20.0, 0.0)), name="chicane")
     env = UTurnEnv(3, "awd", road=chicane)
-    total, info, _ = drive(env, PathFollower(tyre=3))
+    states = []
+    total, info, _ = drive(env, PathFollower(tyre=3), states=states)
     assert info["termination"] == "finished"
-    assert total == pytest.approx(-info["manoeuvre_time"] + chicane.length / env.reference_speed, abs=1e-9)
+    assert total == pytest.approx(-crossing_time(states, 60.0) + 60.0 / V_REF, abs=1e-9)
 
 
 def test_make_without_prior_import():
@@ -259,3 +304,17 @@ def test_make_without_prior_import():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["UTurnEnv", "UTurnVectorEnv"]
+
+
+def test_the_env_runs_without_the_training_stack():
+    """Importing uturn_env and stepping the env (single and batched) loads neither torch nor stable-baselines3."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, gymnasium as gym, uturn_env; "
+            "env = gym.make('uturn_env:UTurn-v0', tyre=4, layout='awd'); env.reset(seed=0); env.step(np.zeros(2)); "
+            "v = uturn_env.UTurnVectorEnv(2); v.reset(seed=0); v.step(np.zeros((2, 2))); "
+            "print(sorted(m for m in ('torch', 'stable_baselines3') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["[]"]

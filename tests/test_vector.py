@@ -6,6 +6,7 @@ import pytest
 
 from uturn_env import RANDOM_START, UTurnEnv, UTurnVectorEnv
 from uturn_env.drivers import PathFollower
+from uturn_env.episode import TERMINATION_NAMES
 from uturn_env.vector import make_sb3_vec_env
 
 
@@ -29,8 +30,12 @@ def test_batched_equals_single(backend):
             np.testing.assert_allclose(vinfo["state"][i], info["state"], rtol=0, atol=1e-10)
             np.testing.assert_allclose(vobs[i], obs, rtol=0, atol=1e-6)
             assert vrew[i] == pytest.approx(rew, abs=1e-10) and vterm[i] == term
+            assert TERMINATION_NAMES[vinfo["termination"][i]] == info["termination"]
         done_single = term or trunc
-    assert done_single or k == steps - 1
+    # these random actions leave the road after 50 steps: the comparison covered the episode's end, and the next
+    # batched step was the autoreset (NEXT_STEP: zero reward, the clock back at 0)
+    assert done_single and info["termination"] == "off_road" and k == 50
+    assert np.all(vrew == 0.0) and np.all(vinfo["t"] == 0.0) and not vterm.any()
 
 
 def test_batched_distance_starts_equal_single():
@@ -98,8 +103,37 @@ def test_bad_batched_input():
         UTurnVectorEnv(num_envs=2, layout="4x4")
 
 
-def test_sb3_adapter_trains_and_matches():
-    from stable_baselines3.common.env_checker import check_env as sb3_check  # noqa: F401
+def test_sb3_checker_accepts_the_single_env():
+    import warnings
+
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SB3 reports its objections as warnings
+        sb3_check(UTurnEnv(1, "awd"), warn=True, skip_render_check=True)
+
+
+def test_sb3_sac_trains_on_the_batched_adapter():
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    vec = VecMonitor(make_sb3_vec_env(num_envs=4, seed=0, tyre=1, layout="awd", max_episode_steps=40))
+    model = SAC("MlpPolicy", vec, learning_starts=100, batch_size=64, policy_kwargs={"net_arch": [32, 32]}, seed=0,
+                device="cpu")
+    before = [p.detach().clone() for p in model.actor.parameters()]
+    model.learn(300)
+    assert model.num_timesteps >= 300
+    # 300 transitions from 4 cars: the buffer holds them all (75 rows of 4) and the truncations at 40 steps were
+    # reset by the adapter, so episodes were completed
+    assert model.replay_buffer.size() * vec.num_envs >= 300 and len(model.ep_info_buffer) > 0
+    # gradient steps after learning_starts moved the actor
+    assert any(not torch.equal(a, p) for a, p in zip(before, model.actor.parameters()))
+    action, _ = model.predict(vec.reset(), deterministic=True)
+    assert action.shape == (4, 2) and np.all(np.abs(action) <= 1.0)
+
+
+def test_sb3_adapter_matches_the_single_env():
     from stable_baselines3.common.vec_env import VecMonitor
 
     vec = make_sb3_vec_env(num_envs=3, seed=4, tyre=1, layout="awd")

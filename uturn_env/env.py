@@ -104,7 +104,9 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     ``distance`` [m] starts the car further down the road (ss = distance, in straight running: the trim state
     above at that ss, steer and torque 0) and ``distance_noise`` adds uniform noise of that half-width to it,
     clipped to [0, L): ``{"distance_noise": 30.0}`` starts half of the episodes at the start line and the rest spread
-    over the first straight. ``info["t"]`` and the reward count from the reset either way.
+    over the first straight. ``info["t"]`` and the reward count from the reset either way. A start (after the noise)
+    with the car centre or an axle centre off the road (offset sn, sn - b sin(alpha), sn + a sin(alpha) outside
+    ``[-road.right_width, road.left_width]``) raises a ``ValueError``.
 
     ## Episode End
     Termination (``info["termination"]``):
@@ -196,6 +198,19 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         self.time = 0.0
         self.path: list[tuple[float, float]] = []
         self._renderer: Any = None
+
+    # ------------------------------------------------------------------ copies
+    # ``pickle`` and ``copy.deepcopy`` carry the whole episode (simulator state, time, RNG, settings); the
+    # integrator re-attaches its compiled library, a renderer window is not copied (a copy draws its own).
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        del state["_action_row"]  # a view into _action, rebuilt below
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._action_row = self._action[0]
 
     # ------------------------------------------------------------------ API
     @property
@@ -334,4 +349,20 @@ def start_state(options: dict[str, Any] | None, rng: np.random.Generator, model:
     """The simulator row of a reset (the 14 states, then steer and torque): the trim state of
     :func:`start_conditions` at its distance down the road, steer and torque 0."""
     speed, offset, heading, distance = start_conditions(options, rng, road.length)
+    check_start_on_road(offset, heading, model, road)
     return trim_state(speed, model, sn=offset, alpha=heading, ss=distance) + [0.0, 0.0]
+
+
+def check_start_on_road(offset: float, heading: float, model: Model, road: Road) -> None:
+    """A clear error for a start whose car centre or an axle centre (eqs. 34-35) is off the road: such an episode
+    would end in its first step. The edges themselves are on the road, as for the termination rule."""
+    z = [0.0] * N_STATES
+    z[SN], z[ALPHA] = offset, heading
+    rear, front = episode.axle_offsets(z, model, MATH)
+    low, high = -road.right_width, road.left_width
+    points = {"car centre": offset, "rear axle": rear, "front axle": front}
+    off = [f"{name} at {value:.4g} m" for name, value in points.items() if not low <= value <= high]
+    if off:
+        raise ValueError(f"reset start off the road (offset {offset!r} m, heading {heading!r} rad): "
+                         f"{', '.join(off)}; the car centre and both axles must be within [{low:g}, {high:g}] m "
+                         "(sn - b sin(heading), sn + a sin(heading) for the axles)")

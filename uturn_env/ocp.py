@@ -24,8 +24,16 @@ so the free final time becomes a state ``t`` with dt/dss = 1 / (dss/dt) = (1 - s
 Mesh nodes sit on the curvature jumps of the road (``road.breakpoints``) and K is evaluated once per interval at its
 midpoint, so the collocation polynomials never see the discontinuity.
 
->>> result = solve(4, "awd", mesh=20, degree=2)  # doctest: +SKIP
->>> result.success, round(result.manoeuvre_time, 2)  # doctest: +SKIP
+The shipped optimum of gravel / all-wheel drive, 1.6 % faster than the paper's 7.850 s (Table 4):
+
+>>> best = load_optimum(4, "awd")
+>>> best.success, best.status, round(best.manoeuvre_time, 3), round(best.exit_speed * 3.6, 1)
+(True, 'Solve_Succeeded', 7.728, 59.2)
+>>> round(100 * (best.manoeuvre_time / 7.850 - 1), 1)
+-1.6
+
+``solve(4, "awd", mesh=20, degree=2)`` re-solves the same cell on a coarse mesh,
+``solve(4, "awd", warm_start=best)`` on the default mesh.
 """
 
 from __future__ import annotations

@@ -278,15 +278,34 @@ class Integrator:
         self.h = self.dt / substeps
         self._lib: Any = None
         if backend in ("auto", "c"):
-            try:
-                self._lib = _load_library(model, road, self.dt, self.h)
-            except Exception as err:  # noqa: BLE001 - any build problem falls back to numpy under "auto"
-                if backend == "c":
-                    raise RuntimeError(f"the C backend is unavailable: {err}") from err
-                warnings.warn(f"uturn_env: C backend unavailable ({err}); using the slower numpy backend",
-                              RuntimeWarning, stacklevel=2)
+            self._lib = self._attach(required=backend == "c", stacklevel=3)
         self.backend = "c" if self._lib is not None else "numpy"
         self._addresses: dict[int, tuple[np.ndarray, int]] = {}
+
+    def _attach(self, required: bool, stacklevel: int) -> Any:
+        """The compiled library of this model (built or found in the disk cache); None with a warning when it
+        cannot be had and ``required`` is false."""
+        try:
+            return _load_library(self.model, self.road, self.dt, self.h)
+        except Exception as err:  # noqa: BLE001 - any build problem falls back to numpy unless C is required
+            if required:
+                raise RuntimeError(f"the C backend is unavailable: {err}") from err
+            warnings.warn(f"uturn_env: C backend unavailable ({err}); using the slower numpy backend",
+                          RuntimeWarning, stacklevel=stacklevel)
+            return None
+
+    # Pickling and deep copies: the ctypes library handle and the address cache (pointers into this process's
+    # arrays) stay behind; the copy re-attaches the library from the disk cache, as the constructor does.
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_lib"] = None
+        state["_addresses"] = {}
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._addresses = {}
+        self._lib = self._attach(required=True, stacklevel=3) if self.backend == "c" else None
 
     def _address(self, array: np.ndarray) -> int:
         """Data pointer of an array; cached per array object (``ndarray.ctypes`` costs microseconds per access)."""

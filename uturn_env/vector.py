@@ -29,6 +29,9 @@ class UTurnVectorEnv(VectorEnv):
     ``info`` holds arrays over the batch: ``state`` (N, 14), ``steer``, ``torque``, ``t``, the reward parts,
     ``termination`` (integer codes, names in ``uturn_env.episode.TERMINATION_NAMES``) and, masked by
     ``_manoeuvre_time`` etc., the finish values of the cars that finished in this step.
+
+    ``pickle`` and ``copy.deepcopy`` carry the whole batch (states, times, step counts, every car's RNG, the reset
+    options); the copy shares nothing with the original.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -158,8 +161,10 @@ class UTurnVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
-        for i in index:
-            self._z[i] = start_state(self._options, self._rngs[i], self.model, self.road)
+        # all start rows first: a start off the road (ValueError) leaves every car as it was
+        rows = [start_state(self._options, self._rngs[i], self.model, self.road) for i in index]
+        for i, row in zip(index, rows):
+            self._z[i] = row
             self.time[i] = 0.0
             self.steps[i] = 0
 
