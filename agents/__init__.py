@@ -62,13 +62,15 @@ VARIANTS = ("sac-es", "sac", "sac-demo")
 DEFAULT_VARIANT = "sac-es"
 
 
-def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> Path:
+def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: Path | None = None) -> Path:
+    """Where the shipped ``variant`` driver of a cell lives (under ``root``, default the package's models/)."""
     from uturn_env.params import get_layout, get_tyre
 
     get_tyre(tyre)
     if variant not in VARIANTS:
         raise ValueError(f"unknown driver variant {variant!r}: allowed are {', '.join(VARIANTS)}")
-    base = MODELS if variant == "sac" else MODELS / variant
+    root = MODELS if root is None else Path(root)
+    base = root if variant == "sac" else root / variant
     return base / f"tyre{int(tyre)}_{get_layout(layout).name}"
 
 

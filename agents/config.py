@@ -132,6 +132,12 @@ def load_config(path: Path) -> TrainConfig:
         raise ValueError(f"{path} is not a valid training config: {err}") from err
 
 
+def cpu_time() -> float:
+    """CPU seconds of this process and of its finished child processes (the C compiler of new models)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def repo_relative(path: Path) -> Path:
     """``path`` relative to the repository when inside it (recorded commands then work on any clone)."""
     try:

@@ -1,13 +1,14 @@
 """Evolution-strategies fine-tuning of a trained SAC actor on the manoeuvre time: the ``sac-es`` drivers.
 
-    python -m agents.finetune --tyre 1 --layout awd            # from models/tyre1_awd -> runs/es_tyre1_awd, 1800 its
-    python -m agents.finetune --tyre 1 --layout awd --resume   # continue after a kill
+    python train.py --tyre 1 --layout awd                      # stage 2 of the pipeline (agents.pipeline)
+    python train.py --tyre 1 --layout awd --stage es --from models/tyre1_awd   # fine-tune a given driver
 
 Why: SAC's critics learn the value of the stochastic policy through a function approximator; the kept actors
 settle 10-15 % above the optimum and keep 1.4-2.3 m away from every road edge (the optimum uses the full width).
 Here the deterministic actor is improved directly on what the benchmark scores, with no critic in between:
 antithetic evolution strategies (Salimans et al., 2017) over all actor weights, fitness = mean cost over a batch
-of randomised starts (``uturn_env.RANDOM_START``, fresh every iteration, the same for the whole population):
+of starts (fresh every iteration, the same for the whole population; for the robust drivers drawn with model
+errors, wide starts and sensor noise from an envelope, :class:`ESConfig`):
 the manoeuvre time of a finished run, ``UNFINISHED_COST - 10 s * distance covered / L`` (20-30 s, worse than any
 finish) of a run that did not finish. Centered-rank fitness shaping, Adam. Every ``eval_every`` iterations the mean
 weights are evaluated like the SAC training does (nominal start + seeded randomised starts, the float32 torch
@@ -20,12 +21,11 @@ population runs as one batched env (``uturn_env.UTurnVectorEnv``): one car per (
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import math
-import sys
 import time
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +35,10 @@ from uturn_env import RANDOM_START
 from uturn_env.dynamics import SS
 from uturn_env.episode import FINISHED
 from uturn_env.params import Perturbation
+from uturn_env.robustness import Case, Envelope
 from uturn_env.vector import UTurnVectorEnv
 
-from .config import TrainConfig, repo_relative, write_atomic
+from .config import TrainConfig, cpu_time, repo_relative, write_atomic
 
 UNFINISHED_COST = 30.0  # [s] cost of a run that ends before the finish line, minus 10 s * covered share of L
 CHECKPOINT = "es_state.npz"
@@ -102,21 +103,52 @@ def forward(layers: list[tuple[np.ndarray, np.ndarray]], obs: np.ndarray) -> np.
     return np.tanh(h)
 
 
-def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray,
-                     seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Drive every candidate of ``thetas`` (P, size) from the randomised starts ``seeds`` (K); one car per
+class BatchedActor:
+    """The deterministic actors of P candidates (:meth:`ActorVector.split` weights) as float32 torch tensors, for
+    the population rollouts: the same arithmetic as the shipped float32 torch actor, and twice as fast as float64
+    numpy on these small batched products."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        import torch
+
+        self.torch = torch
+        self.weights = [(torch.from_numpy(np.ascontiguousarray(np.transpose(w, (0, 2, 1)), dtype=np.float32)),
+                         torch.from_numpy(np.ascontiguousarray(b[:, None, :], dtype=np.float32))) for w, b in layers]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """obs (P, K, n_obs) -> actions (P, K, 2)."""
+        torch = self.torch
+        with torch.no_grad():
+            h = torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
+            for i, (w, b) in enumerate(self.weights):
+                h = torch.baddbmm(b, h, w)
+                if i < len(self.weights) - 1:
+                    h = torch.relu(h)
+            return torch.tanh(h).numpy()
+
+
+def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray, seeds: list[int],
+                     options: dict[str, Any] | None = RANDOM_START, obs_noise: float = 0.0,
+                     noise_seed: int = 0, batched: BatchedActor | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Drive every candidate of ``thetas`` (P, size) from the starts ``seeds`` (K; reset ``options``, RANDOM_START
+    by default, None = Table 3), with Gaussian noise of std ``obs_noise`` on what the actor sees; one car per
     (candidate, start) of ``vec`` (P * K cars). Returns the costs (P, K) and whether each run finished (P, K)."""
     p, k = len(thetas), len(seeds)
     if vec.num_envs != p * k:
         raise ValueError(f"the batched env has {vec.num_envs} cars, need {p} candidates x {k} starts")
-    obs, _ = vec.reset(seed=[s for _ in range(p) for s in seeds], options=RANDOM_START)
+    obs, _ = vec.reset(seed=[s for _ in range(p) for s in seeds], options=options)
+    noise = np.random.default_rng([noise_seed, 11]) if obs_noise else None
     cost = np.zeros(p * k)
     finished = np.zeros(p * k, dtype=bool)
     active = np.ones(p * k, dtype=bool)
-    layers = actor.split(thetas)  # once per population, not per step
+    if batched is None:
+        batched = BatchedActor(actor.split(thetas))  # once per population, not per step
     while active.any():  # the env truncates every run at max_episode_steps
-        act = forward(layers, obs.reshape(p, k, -1).astype(np.float64)).reshape(p * k, -1)
-        obs, _, terminated, truncated, info = vec.step(act.astype(np.float32))
+        seen = obs.astype(np.float64)
+        if noise is not None:
+            seen = seen + noise.normal(0.0, obs_noise, seen.shape)
+        act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)
+        obs, _, terminated, truncated, info = vec.step(act)
         ended = active & (terminated | truncated)
         ok = ended & (info["termination"] == FINISHED)
         cost[ok] = info["manoeuvre_time"][ok]
@@ -128,16 +160,82 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
     return cost.reshape(p, k), finished.reshape(p, k)
 
 
-def start_groups(starts: int, model_spread: float) -> list[tuple[Perturbation, list[int]]]:
-    """Which model each of the ``starts`` randomised starts of an iteration is driven on: all on the cell's own model,
-    or with ``model_spread`` s > 0 in turn on the nominal model and the four corners mass x (1 +- s), friction D x
-    (1 +- s) (start k on model k mod 5). Returns (model, start indices) per model used."""
-    models = [Perturbation("nominal")]
-    if model_spread:
-        models += [Perturbation(f"m{m:+g}D{d:+g}", mass_scale=1 + m * model_spread, friction_scale=1 + d * model_spread)
-                   for m in (-1, 1) for d in (-1, 1)]
-    groups = [(model, [k for k in range(starts) if k % len(models) == i]) for i, model in enumerate(models)]
-    return [(model, index) for model, index in groups if index]
+#: What the robust drivers train on: a little wider than the test envelope (uturn_env.robustness.ENVELOPE), so
+#: that its edges are inside the training distribution, not at its border.
+TRAINING_ENVELOPE = Envelope(mass=0.12, yaw_inertia=0.12, friction=0.06, start_scale=2.2, obs_noise=0.01)
+
+
+@dataclass
+class ESConfig:
+    """Settings of one fine-tuning (saved as ``finetune.json``; one home for their defaults).
+
+    With ``robust`` the randomised starts of every iteration are drawn from ``envelope`` (model errors, wide starts,
+    sensor noise; :class:`uturn_env.robustness.Envelope`): ``nominal_starts`` of the ``starts`` are the Table 3
+    start on the cell's own model, each other one a start from the envelope's box on a model drawn from a pool of
+    ``model_pool`` models sampled inside the envelope (fixed per run seed; ``models_per_iteration`` of them per
+    iteration, as few batched rollouts are cheaper than many), with sensor noise. The evaluations
+    that pick the kept actor then use ``eval_starts`` validation cases drawn the same way (other seeds)."""
+
+    iterations: int = 2000
+    population: int = 48
+    starts: int = 6
+    sigma: float = 0.01
+    lr: float = 0.001
+    eval_every: int = 10
+    eval_starts: int = 20
+    seed: int = 0
+    robust: bool = True
+    envelope: dict[str, float] = field(default_factory=lambda: asdict(TRAINING_ENVELOPE))
+    model_pool: int = 16
+    models_per_iteration: int = 2
+    nominal_starts: int = 1
+
+    def check(self) -> None:
+        for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
+                     "models_per_iteration"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.population % 2:
+            raise ValueError(f"population must be even (antithetic pairs), got {self.population}")
+        for name in ("sigma", "lr"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a number > 0, got {value!r}")
+        if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
+            raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
+                             f"got {self.nominal_starts!r}")
+        self.training_envelope()
+
+    def training_envelope(self) -> Envelope:
+        try:
+            return Envelope(**self.envelope)
+        except TypeError as err:
+            raise ValueError(f"envelope must have the fields of uturn_env.robustness.Envelope: {err}") from err
+
+
+def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbation]:
+    """The pool of randomised training models of a run."""
+    return [envelope.sample_model(np.random.default_rng([seed, 23, j])) for j in range(count)]
+
+
+def validation_cases(envelope: Envelope, count: int) -> list[Case]:
+    """The cases that pick the kept actor of a robust run: models, wide starts and sensor noise from ``envelope``,
+    seeds 1000 + k (the leaderboard's test set uses others)."""
+    return [Case("validation", envelope.sample_model(np.random.default_rng([1000 + k, 29])), 1000 + k,
+                 envelope.start_options(), envelope.obs_noise) for k in range(count)]
+
+
+def iteration_starts(rng: np.random.Generator, config: ESConfig) -> list[tuple[int, int]]:
+    """(model, start seed) of each start of one iteration: model -1 is the cell's own model from the Table 3 start,
+    j >= 0 the pool model j from an envelope start (robust runs); without ``robust`` all are RANDOM_START on the
+    cell's own model (model -2)."""
+    seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, config.starts)]
+    if not config.robust:
+        return [(-2, s) for s in seeds]
+    models = rng.choice(config.model_pool, size=min(config.models_per_iteration, config.model_pool), replace=False)
+    return [(-1 if k < config.nominal_starts else int(models[(k - config.nominal_starts) % len(models)]), seeds[k])
+            for k in range(config.starts)]
 
 
 def centered_ranks(values: np.ndarray) -> np.ndarray:
@@ -179,105 +277,130 @@ def source_folder(tyre: int, layout: str, source: str | None) -> Path:
     return repo_relative(Path(source) if source else model_folder(tyre, layout, "sac"))
 
 
-def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, iterations: int = 1800,
-             population: int = 48, starts: int = 6, sigma: float = 0.01, lr: float = 0.001, eval_every: int = 10,
-             eval_starts: int = 20, seed: int = 0, model_spread: float = 0.0, resume: bool = False,
-             log: Any = print) -> dict[str, Any]:
-    """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring."""
+def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, config: ESConfig | None = None,
+             resume: bool = False, log: Any = print, progress: Any = None) -> dict[str, Any]:
+    """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring.
+    ``progress(iteration, total, result)`` is called after every iteration (``result`` after evaluations, else
+    None). CPU and wall time are carried over resumes (``es_state.npz``)."""
+    import torch
+
     from . import SACDriver
     from .training import PolicyDriver, evaluate, score, write_driver
 
+    torch.set_num_threads(1)  # one core per run; parallelism comes from running runs side by side
     out = Path(out)
+    es = config or ESConfig()
+    es.check()
     settings: dict[str, Any] = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
-                "iterations": iterations, "population": population, "starts": starts, "sigma": sigma, "lr": lr,
-                "eval_every": eval_every, "eval_starts": eval_starts, "seed": seed, "model_spread": model_spread}
-    for name in ("iterations", "population", "starts", "eval_every", "eval_starts"):
-        if isinstance(settings[name], bool) or not isinstance(settings[name], int) or settings[name] < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {settings[name]!r}")
-    if population % 2:
-        raise ValueError(f"population must be even (antithetic pairs), got {population}")
-    if not (isinstance(model_spread, (int, float)) and 0.0 <= model_spread < 0.5):
-        raise ValueError(f"model_spread must be a number in [0, 0.5), got {model_spread!r}")
-    for name in ("sigma", "lr"):
-        if not (isinstance(settings[name], (int, float)) and math.isfinite(settings[name]) and settings[name] > 0):
-            raise ValueError(f"{name} must be a number > 0, got {settings[name]!r}")
+                                **asdict(es)}
     state_file = out / CHECKPOINT
     if resume:
         if not state_file.exists():
             raise FileNotFoundError(f"--resume: no {CHECKPOINT} in {out}; start without --resume")
         saved = json.loads((out / "finetune.json").read_text())
-        settings = {**saved, "iterations": iterations}
+        settings = {**saved, "iterations": es.iterations}
+        known = {f.name for f in fields(ESConfig)}
+        es = ESConfig(**{k: v for k, v in settings.items() if k in known})
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or another --out")
     driver = SACDriver(settings["source"])
-    config: TrainConfig = driver.config
-    if (config.tyre, config.layout) != (tyre, layout):
-        raise ValueError(f"{settings['source']} holds cell {config.cell}, not {tyre}-{layout}")
+    config_sac: TrainConfig = driver.config
+    if (config_sac.tyre, config_sac.layout) != (tyre, layout):
+        raise ValueError(f"{settings['source']} holds cell {config_sac.cell}, not {tyre}-{layout}")
     actor_module = driver.policy.actor
     vector = ActorVector(actor_module.state_dict())
     theta = vector.flatten(actor_module.state_dict())
-    adam = Adam(vector.size, settings["lr"])
-    start_iteration, best_score, best_result, wall_before = 0, -math.inf, None, 0.0
+    adam = Adam(vector.size, es.lr)
+    start_iteration, best_score, best_result, wall_before, cpu_before = 0, -math.inf, None, 0.0, 0.0
+    env_steps = episodes = 0  # of the training rollouts (evaluations not counted)
     if resume:
         with np.load(state_file) as data:
             theta, adam.m, adam.v = data["theta"], data["m"], data["v"]
             adam.t, start_iteration, best_score = int(data["t"]), int(data["iteration"]), float(data["best_score"])
             wall_before = float(data["wall"]) if "wall" in data else 0.0
+            cpu_before = float(data["cpu"]) if "cpu" in data else 0.0
+            env_steps = int(data["env_steps"]) if "env_steps" in data else 0
+            episodes = int(data["episodes"]) if "episodes" in data else 0
         best_result = json.loads((out / "best" / "result.json").read_text()) if (out / "best").exists() else None
         log(f"resuming {out} at iteration {start_iteration}")
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "finetune.json", json.dumps(settings, indent=2))
-    half = settings["population"] // 2
-    groups = start_groups(settings["starts"], float(settings.get("model_spread", 0.0)))
-    vecs = [UTurnVectorEnv(settings["population"] * len(index),
-                           **{**config.env_kwargs(), **perturbation.env_kwargs(config.tyre)})
-            for perturbation, index in groups]
+    envelope = es.training_envelope()
+    env_kwargs = config_sac.env_kwargs()
+    pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
+    cases = validation_cases(envelope, es.eval_starts) if es.robust else None
+    vecs: dict[tuple[int, int], UTurnVectorEnv] = {}
+
+    def vec_for(model: int, starts: int) -> UTurnVectorEnv:
+        if (model, starts) not in vecs:
+            kwargs = {**env_kwargs, **pool[model].env_kwargs(tyre)} if model >= 0 else env_kwargs
+            vecs[model, starts] = UTurnVectorEnv(es.population * starts, **kwargs)
+        return vecs[model, starts]
 
     def evaluate_theta(vector_theta: np.ndarray) -> dict[str, Any]:
         actor_module.load_state_dict(vector.state_dict(vector_theta))
-        return evaluate(PolicyDriver(driver.policy), config, settings["eval_starts"])
+        return evaluate(PolicyDriver(driver.policy), config_sac, es.eval_starts, cases=cases)
+
+    t0, c0 = time.perf_counter(), cpu_time()
 
     def checkpoint(iteration: int) -> None:
         buffer = io.BytesIO()
         np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration, best_score=best_score,
-                 wall=wall_before + time.perf_counter() - t0)
+                 wall=wall_before + time.perf_counter() - t0, cpu=cpu_before + cpu_time() - c0,
+                 env_steps=env_steps, episodes=episodes)
         write_atomic(state_file, buffer.getvalue())
 
     if start_iteration == 0:
         best_result = evaluate_theta(theta)
         best_score = score(best_result)
         best_result.update(iteration=0, es_cost=math.nan)
-        write_driver(out / "best", vector.state_dict(theta), config, best_result)
+        write_driver(out / "best", vector.state_dict(theta), config_sac, best_result)
         _history(out, best_result)
         log(_line(best_result, "start"))
-    t0 = time.perf_counter()
-    for iteration in range(start_iteration, settings["iterations"]):
-        rng = np.random.default_rng([settings["seed"], iteration])
+    half = es.population // 2
+    for iteration in range(start_iteration, es.iterations):
+        rng = np.random.default_rng([es.seed, iteration])
         eps = rng.standard_normal((half, vector.size))
-        thetas = np.concatenate([theta + settings["sigma"] * eps, theta - settings["sigma"] * eps])
-        seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, settings["starts"])]
-        costs = np.zeros((len(thetas), len(seeds)))
-        finished = np.zeros((len(thetas), len(seeds)), dtype=bool)
-        for vec, (_, index) in zip(vecs, groups):
-            costs[:, index], finished[:, index] = population_costs(vec, vector, thetas, [seeds[k] for k in index])
+        thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])
+        batched = BatchedActor(vector.split(thetas))
+        starts = iteration_starts(rng, es)
+        costs = np.zeros((len(thetas), len(starts)))
+        finished = np.zeros((len(thetas), len(starts)), dtype=bool)
+        for model in sorted({m for m, _ in starts}):
+            index = [k for k, (m, _) in enumerate(starts) if m == model]
+            options = None if model == -1 else (RANDOM_START if model == -2 else envelope.start_options())
+            noise = envelope.obs_noise if model >= 0 else 0.0
+            vec = vec_for(model, len(index))
+            costs[:, index], finished[:, index] = population_costs(
+                vec, vector, thetas, [starts[k][1] for k in index], options=options,
+                obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched)
+            env_steps += int(vec.steps.sum())
+            episodes += vec.num_envs
         mean_cost = costs.mean(axis=1)
-        theta = theta + adam.step(es_gradient(eps, mean_cost, settings["sigma"]))
-        if (iteration + 1) % settings["eval_every"] == 0 or iteration + 1 == settings["iterations"]:
+        theta = theta + adam.step(es_gradient(eps, mean_cost, es.sigma))
+        result = None
+        if (iteration + 1) % es.eval_every == 0 or iteration + 1 == es.iterations:
             result = evaluate_theta(theta)
             result.update(iteration=iteration + 1, es_cost=float(mean_cost.mean()),
-                          es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1))
+                          es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1),
+                          cpu_s=round(cpu_before + cpu_time() - c0, 1))
             tag = ""
             if score(result) > best_score:
                 best_score, best_result, tag = score(result), result, "*best*"
-                write_driver(out / "best", vector.state_dict(theta), config, result)
+                write_driver(out / "best", vector.state_dict(theta), config_sac, result)
             _history(out, result)
             log(_line(result, tag))
             checkpoint(iteration + 1)
+        if progress is not None:
+            progress(iteration + 1, es.iterations, result)
+    if start_iteration >= es.iterations:
+        log(f"{out}: the budget of {es.iterations} iterations is already reached (kept iteration "
+            f"{(best_result or {}).get('iteration')}); pass a larger iteration budget to continue")
     return best_result or {}
 
 
 HISTORY_FIELDS = ("iteration", "time", "gap_percent", "finish_rate", "exit_speed_kmh", "max_drift_deg",
-                  "termination", "es_cost", "es_finished", "wall_s")
+                  "termination", "es_cost", "es_finished", "wall_s", "cpu_s")
 
 
 def wall_seconds(history: list[dict[str, str]]) -> float | None:
@@ -296,51 +419,9 @@ def _history(out: Path, result: dict[str, Any]) -> None:
 
 
 def _line(result: dict[str, Any], tag: str) -> str:
-    return (f"[es {result['iteration']:5d}] time {result['time']:.3f} s  gap {result['gap_percent']:+.2f} %  "
-            f"finish {100 * result['finish_rate']:.0f} %  population cost {result.get('es_cost', math.nan):.3f} s  "
-            f"{tag}")
+    from .training import format_result
 
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m agents.finetune", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tyre", type=int, required=True, help="road surface 1-4")
-    p.add_argument("--layout", required=True, help="fwd, rwd or awd")
-    p.add_argument("--from", dest="source", help="driver folder to start from (default: the shipped SAC driver, "
-                   "models/tyre<T>_<layout>)")
-    p.add_argument("--out", type=Path, help="run folder (default runs/es_tyre<T>_<layout>)")
-    p.add_argument("--iterations", type=int, default=1800, help="ES iterations (default 1800, the shipped drivers)")
-    p.add_argument("--population", type=int, default=48, help="candidates per iteration, even (default 48)")
-    p.add_argument("--starts", type=int, default=6, help="randomised starts per candidate (default 6)")
-    p.add_argument("--sigma", type=float, default=0.01, help="std of the weight perturbations (default 0.01)")
-    p.add_argument("--lr", type=float, default=0.001, help="Adam step size (default 0.001)")
-    p.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--model-spread", type=float, default=0.0, metavar="S",
-                   help="also drive the randomised starts on models with mass and tyre friction scaled by 1 +- S "
-                        "(robustness; default 0: the cell's own model only)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from uturn_env.params import get_layout, get_tyre
-
-    try:
-        get_tyre(args.tyre)
-        layout = get_layout(args.layout).name
-        out = args.out or Path("runs") / f"es_tyre{args.tyre}_{layout}"
-        result = finetune(args.tyre, layout, out, source=args.source, iterations=args.iterations,
-                          population=args.population, starts=args.starts, sigma=args.sigma, lr=args.lr,
-                          eval_every=args.eval_every, seed=args.seed, model_spread=args.model_spread,
-                          resume=args.resume)
-    except (FileExistsError, FileNotFoundError, ValueError) as err:
-        parser.error(str(err))  # exit status 2
-    print(f"done: kept iteration {result.get('iteration')} ({result.get('time', math.nan):.3f} s) in {out / 'best'}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    cost = result.get("es_cost", math.nan)
+    population = f"population cost {cost:.3f} s  " if math.isfinite(cost) else ""
+    return (f"[es {result['iteration']:5d}] {format_result(result)}  finish {100 * result['finish_rate']:.0f} %  "
+            f"{population}{tag}")

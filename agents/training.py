@@ -7,6 +7,7 @@ import io
 import json
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +20,10 @@ from stable_baselines3.common.vec_env import VecMonitor
 
 from uturn_env import RANDOM_START, UTurnEnv
 from uturn_env.evaluation import rollout
+from uturn_env.robustness import Case
 from uturn_env.vector import make_sb3_vec_env
 
-from .config import TrainConfig, load_config, write_atomic
+from .config import TrainConfig, cpu_time, load_config, write_atomic
 
 CHECKPOINTS = "checkpoints"
 
@@ -47,17 +49,31 @@ class PolicyDriver:
         return action
 
 
-def evaluate(driver: Any, config: TrainConfig, starts: int) -> dict[str, Any]:
-    """Nominal start plus ``starts`` seeded randomised starts; time and gap are those of the nominal run."""
+def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case] | None = None) -> dict[str, Any]:
+    """Nominal start plus ``starts`` seeded randomised starts (or, if given, the robustness ``cases``: models,
+    starts and sensor noise); time and gap are those of the nominal run, the finish rate over all runs."""
     env = UTurnEnv(**config.env_kwargs())
     nominal = rollout(env, driver, seed=0)
-    randomised = [rollout(env, driver, seed=1000 + i, options=RANDOM_START) for i in range(starts)]
+    if cases is None:
+        randomised = [rollout(env, driver, seed=1000 + i, options=RANDOM_START) for i in range(starts)]
+    else:
+        randomised = [rollout(case.env(config.tyre, config.layout, config.control_period), driver, seed=case.seed,
+                              options=case.options) for case in cases]
     finished = [nominal.finished] + [e.finished for e in randomised]
     best = optimum_time(config.tyre, config.layout)
     time_ = nominal.time if nominal.finished else math.nan
     return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
             "finish_rate": float(np.mean(finished)), "exit_speed_kmh": nominal.exit_speed * 3.6,
             "max_drift_deg": math.degrees(nominal.max_drift), "termination": nominal.termination}
+
+
+def format_result(result: dict[str, Any]) -> str:
+    """``6.200 s (+2.60 %)`` for a finished nominal run, ``DNF (off_road)`` otherwise."""
+    time_ = result.get("time", math.nan)
+    if not (isinstance(time_, (int, float)) and math.isfinite(time_)):
+        return f"DNF ({result.get('termination', 'unknown')})"
+    gap = result.get("gap_percent", math.nan)
+    return f"{time_:.3f} s ({gap:+.2f} %)" if math.isfinite(gap) else f"{time_:.3f} s"
 
 
 def score(result: dict[str, Any]) -> float:
@@ -68,31 +84,54 @@ def score(result: dict[str, Any]) -> float:
 
 class EvalCheckpointCallback(BaseCallback):
     """Every ``eval_freq`` steps: deterministic evaluation (printed, logged to TensorBoard and eval.csv, best model
-    kept); every ``checkpoint_freq`` steps: model + replay buffer + counters, so a killed run resumes."""
+    kept); every ``checkpoint_freq`` steps: model + replay buffer + counters (and the CPU time so far), so a killed
+    run resumes. With ``progress`` a progress bar shows the steps and the last evaluation's gap."""
 
-    def __init__(self, config: TrainConfig, run_dir: Path, best_score: float = -math.inf) -> None:
+    def __init__(self, config: TrainConfig, run_dir: Path, best_score: float = -math.inf, cpu_before: float = 0.0,
+                 progress: bool = False, cases: Sequence[Case] | None = None) -> None:
         super().__init__()
         self.config, self.run_dir = config, run_dir
         self.best_score = best_score
+        self.cases = cases
         self._last_eval = self._last_ckpt = 0
         self._start = time.time()
+        self.cpu_before, self._cpu0 = cpu_before, cpu_time()
+        self._progress = progress
+        self._bar: Any = None
+
+    def cpu_seconds(self) -> float:
+        return self.cpu_before + cpu_time() - self._cpu0
 
     def _on_training_start(self) -> None:
         self._last_eval = self._last_ckpt = self.num_timesteps
+        if self._progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.config.timesteps, initial=self.num_timesteps, desc="sac", unit="step",
+                             dynamic_ncols=True)
+            self._bar.set_postfix_str("no evaluation yet")
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
 
     def _on_step(self) -> bool:
+        if self._bar is not None:
+            self._bar.update(self.num_timesteps - self._bar.n)
         if self.num_timesteps - self._last_eval >= self.config.eval_freq:
             self._last_eval = self.num_timesteps
             self.run_evaluation()
         if self.num_timesteps - self._last_ckpt >= self.config.checkpoint_freq:
             self._last_ckpt = self.num_timesteps
-            save_checkpoint(self.model, self.run_dir, self.best_score)
+            save_checkpoint(self.model, self.run_dir, self.best_score, self.cpu_seconds())
         return True
 
     def run_evaluation(self) -> dict[str, Any]:
-        result = evaluate(PolicyDriver(self.model.policy), self.config, self.config.eval_starts)
+        result = evaluate(PolicyDriver(self.model.policy), self.config, self.config.eval_starts, self.cases)
         result["timesteps"] = self.num_timesteps
         result["wall_s"] = round(time.time() - self._start, 1)
+        result["cpu_s"] = round(self.cpu_seconds(), 1)
         for key in ("time", "gap_percent", "finish_rate", "exit_speed_kmh", "max_drift_deg"):
             self.logger.record(f"eval/{key}", result[key])
         append_history(self.run_dir / "eval.csv", result)
@@ -100,9 +139,13 @@ class EvalCheckpointCallback(BaseCallback):
         if improved:
             self.best_score = score(result)
             save_policy(self.model, self.run_dir / "best", self.config, result)
-        print(f"[eval {self.num_timesteps:>7d} steps] time {result['time']:.3f} s  gap {result['gap_percent']:+.2f} %  "
-              f"finish {100 * result['finish_rate']:.0f} %  ({result['termination']}){'  *best*' if improved else ''}",
-              flush=True)
+        line = (f"{format_result(result)}  finish {100 * result['finish_rate']:.0f} %"
+                f"{'  *best*' if improved else ''}")
+        if self._bar is not None:
+            self._bar.set_postfix_str(line)
+            self._bar.write(f"[eval {self.num_timesteps:>7d} steps] {line}")
+        else:
+            print(f"[eval {self.num_timesteps:>7d} steps] {line}", flush=True)
         return result
 
 
@@ -132,14 +175,15 @@ def write_driver(folder: Path, actor_state: dict[str, Any], config: TrainConfig,
         write_atomic(folder / "result.json", json.dumps(result, indent=2, default=float))
 
 
-def save_checkpoint(model: Any, run_dir: Path, best_score: float) -> None:
+def save_checkpoint(model: Any, run_dir: Path, best_score: float, cpu_s: float = 0.0) -> None:
     folder = run_dir / CHECKPOINTS
     folder.mkdir(parents=True, exist_ok=True)
     model.save(folder / "model.tmp.zip")
     model.save_replay_buffer(folder / "replay_buffer.tmp.pkl")
     (folder / "model.tmp.zip").replace(folder / "model.zip")
     (folder / "replay_buffer.tmp.pkl").replace(folder / "replay_buffer.pkl")
-    write_atomic(folder / "state.json", json.dumps({"timesteps": model.num_timesteps, "best_score": best_score}))
+    write_atomic(folder / "state.json", json.dumps({"timesteps": model.num_timesteps, "best_score": best_score,
+                                                                  "cpu_s": cpu_s}))
 
 
 def make_env(config: TrainConfig) -> VecMonitor:
@@ -201,14 +245,16 @@ def build_model(config: TrainConfig, env: Any, tensorboard: Path | None) -> SAC:
     )
 
 
-def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar: bool = True) -> SAC:
-    """Train (or resume) one run in ``run_dir``; returns the model. The final policy is ``run_dir/final``, the best
-    evaluated one ``run_dir/best``."""
+def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar: bool = True,
+          cases: Sequence[Case] | None = None) -> dict[str, Any]:
+    """Train (or resume) one run in ``run_dir``. The final policy is ``run_dir/final``, the best evaluated one
+    ``run_dir/best``. Returns a summary: env steps, episodes, CPU and wall seconds (carried over resumes), the best
+    and the final evaluation. ``cases``: the robustness cases of the evaluations (default: randomised starts)."""
     torch.set_num_threads(config.threads)
     run_dir = Path(run_dir)
     ckpt = run_dir / CHECKPOINTS
     env = make_env(config)
-    best_score = -math.inf
+    best_score, cpu_before = -math.inf, 0.0
     if resume:
         if not (ckpt / "model.zip").exists():
             raise FileNotFoundError(f"--resume: no checkpoint in {ckpt}; start without --resume")
@@ -220,7 +266,8 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
         model = SAC.load(ckpt / "model.zip", env=env, device=config.device)
         model.action_noise = make_noise(config)
         model.load_replay_buffer(ckpt / "replay_buffer.pkl")
-        best_score = json.loads((ckpt / "state.json").read_text())["best_score"]
+        state = json.loads((ckpt / "state.json").read_text())
+        best_score, cpu_before = state["best_score"], float(state.get("cpu_s", 0.0))
         buffer = model.replay_buffer
         print(f"resuming {run_dir} at {model.num_timesteps} steps (buffer {buffer.size() if buffer else 0})")
     else:
@@ -250,11 +297,24 @@ def train(config: TrainConfig, run_dir: Path, resume: bool = False, progress_bar
             print(f"demonstrations: {len(demos)} transitions from {demos.episodes} replays of the optimum "
                   f"({demos.finished} finished); behaviour cloning mse {mse:.4f}")
     write_atomic(run_dir / "config.json", config.to_json())
-    callback = EvalCheckpointCallback(config, run_dir, best_score)
+    callback = EvalCheckpointCallback(config, run_dir, best_score, cpu_before, progress=progress_bar, cases=cases)
+    callback.init_callback(model)
     remaining = config.timesteps - model.num_timesteps
-    if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=CallbackList([callback]), reset_num_timesteps=not resume,
-                    progress_bar=progress_bar, tb_log_name="sac")
-    save_checkpoint(model, run_dir, callback.best_score)
-    save_policy(model, run_dir / "final", config, callback.run_evaluation())
-    return model
+    final_file = run_dir / "final" / "result.json"
+    if remaining <= 0 and final_file.exists():
+        print(f"{run_dir}: the budget of {config.timesteps} steps is already reached ({model.num_timesteps} done); "
+              "pass a larger --timesteps to continue")
+        final = json.loads(final_file.read_text())
+    else:
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=CallbackList([callback]), reset_num_timesteps=not resume,
+                        progress_bar=False, tb_log_name="sac")
+        final = callback.run_evaluation()
+        save_checkpoint(model, run_dir, callback.best_score, callback.cpu_seconds())
+        save_policy(model, run_dir / "final", config, final)
+    state = json.loads((ckpt / "state.json").read_text())
+    best_file = run_dir / "best" / "result.json"
+    return {"env_steps": int(model.num_timesteps), "episodes": int(getattr(model, "_episode_num", 0)),
+            "cpu_seconds": float(state.get("cpu_s", 0.0)), "final": final,
+            "best": json.loads(best_file.read_text()) if best_file.exists() else None}
+

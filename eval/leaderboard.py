@@ -15,8 +15,9 @@ Per driver and cell, the same fixed, seeded test for everyone (re-running reprod
   to Table 4, exit speed [km/h], max |beta| [deg], whether it counter-steers (``uturn_env.evaluation.rollout``);
 * ``RANDOM_STARTS`` = 20 randomised starts (``uturn_env.RANDOM_START``, seeds 0-19): finish rate and mean manoeuvre
   time of the finished ones;
-* robustness: the nominal start on 4 perturbed models (mass x0.9 / x1.1, tyre friction D x0.9 / x1.1): finish rate
-  and mean time of the finished ones. The driver is not told about the perturbation.
+* robustness: the 50 runs of the robustness set (:func:`uturn_env.robustness.robustness_set`: the randomised starts
+  above, starts from twice their box, mass / yaw inertia +-10 % and tyre friction D +-5 % with 1 % sensor noise):
+  finish rate and mean time of the finished ones. The driver is not told which case it drives.
 
 Writes ``<out>/leaderboard.md`` (also printed), ``<out>/leaderboard.csv``, ``<out>/leaderboard.json`` and one figure
 per cell ``<out>/leaderboard/cell_tyre{T}_{layout}.png`` (paths on the road, V, delta, beta against ss, each driver
@@ -45,20 +46,18 @@ from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
 from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS
-from uturn_env.params import Perturbation
+from uturn_env.robustness import ROBUSTNESS_CASES, Case, robustness_set
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
 RANDOM_STARTS = tuple(range(20))  # seeds of the randomised starts, the same for every driver
 
 
-PERTURBATIONS = (Perturbation("mass-10%", mass_scale=0.9), Perturbation("mass+10%", mass_scale=1.1),
-                 Perturbation("D-10%", friction_scale=0.9), Perturbation("D+10%", friction_scale=1.1))
 
 #: CSV/JSON columns, in order.
 COLUMNS = ("tyre", "layout", "driver", "termination", "time_s", "gap_ocp_pct", "gap_paper_pct", "exit_speed_kmh",
-           "max_drift_deg", "counter_steer", "random_finish_rate", "random_mean_time_s", "perturbed_finish_rate",
-           "perturbed_mean_time_s", "ocp_time_s", "paper_time_s")
+           "max_drift_deg", "counter_steer", "random_finish_rate", "random_mean_time_s", "robust_finish_rate",
+           "robust_mean_time_s", "ocp_time_s", "paper_time_s")
 
 
 @dataclass
@@ -77,8 +76,8 @@ class Row:
     counter_steer: bool
     random_finish_rate: float  # share of RANDOM_STARTS finished
     random_mean_time_s: float  # mean time over the finished random starts
-    perturbed_finish_rate: float  # share of PERTURBATIONS finished
-    perturbed_mean_time_s: float
+    robust_finish_rate: float  # share of the robustness set finished
+    robust_mean_time_s: float
     ocp_time_s: float
     paper_time_s: float
 
@@ -162,8 +161,7 @@ def evaluate_driver(name: str, driver: Any, tyre: int, layout: str, optimum: Any
     try:
         nominal = _run(env, driver, 0, None)
         randoms = [_run(env, driver, seed, dict(RANDOM_START)) for seed in RANDOM_STARTS]
-        perturbed = [_run(UTurnEnv(layout=layout, control_period=period, **p.env_kwargs(tyre)), driver, 0, None)
-                     for p in PERTURBATIONS]
+        robust = robustness_runs(driver, tyre, layout, robustness_set(), period)
     except DriverSpecError:
         raise
     except Exception as err:
@@ -173,21 +171,27 @@ def evaluate_driver(name: str, driver: Any, tyre: int, layout: str, optimum: Any
     ocp_time = float(optimum.manoeuvre_time) if optimum is not None else math.nan
     paper_time = TABLE4[(tyre, layout)][0]
     random_rate, random_time = _mean_finished(randoms)
-    perturbed_rate, perturbed_time = _mean_finished(perturbed)
+    robust_rate, robust_time = _mean_finished(robust)
     row = Row(tyre=tyre, layout=layout, driver=name, termination=nominal.termination, time_s=time,
               gap_ocp_pct=_gap(time, ocp_time), gap_paper_pct=_gap(time, paper_time),
               exit_speed_kmh=nominal.exit_speed * 3.6, max_drift_deg=math.degrees(nominal.max_drift),
               counter_steer=nominal.counter_steer, random_finish_rate=random_rate, random_mean_time_s=random_time,
-              perturbed_finish_rate=perturbed_rate, perturbed_mean_time_s=perturbed_time, ocp_time_s=ocp_time,
+              robust_finish_rate=robust_rate, robust_mean_time_s=robust_time, ocp_time_s=ocp_time,
               paper_time_s=paper_time)
     return row, nominal
+
+
+def robustness_runs(driver: Any, tyre: int, layout: str, cases: Sequence[Case],
+                    control_period: float = 0.05) -> list[Episode]:
+    """Drive every case of a robustness set (the driver is not told which)."""
+    return [_run(case.env(tyre, layout, control_period), driver, case.seed, case.options) for case in cases]
 
 
 def _rank_key(row: Row) -> tuple[float, float, float, str]:
     """Finished nominal runs by time; then the rest by random-start finish rate; ties by name."""
     if math.isfinite(row.time_s):
         return (0.0, row.time_s, 0.0, row.driver)
-    return (1.0, -row.random_finish_rate, -row.perturbed_finish_rate, row.driver)
+    return (1.0, -row.random_finish_rate, -row.robust_finish_rate, row.driver)
 
 
 def evaluate_cell(tyre: int, layout: str, sources: Sequence[DriverSource], log: Any = None) -> CellResult:
@@ -227,8 +231,9 @@ def to_markdown(results: Sequence[CellResult]) -> str:
     """One table per cell, drivers ranked by nominal time (non-finishers last)."""
     lines = ["# Leaderboard", "",
              f"Nominal start (Table 3); gaps in % of the OCP optimum and of the paper's Table 4; random starts: "
-             f"finished / {len(RANDOM_STARTS)} seeded randomised starts and their mean time; perturbed: finished / "
-             f"{len(PERTURBATIONS)} models ({', '.join(p.name for p in PERTURBATIONS)}) and their mean time. "
+             f"finished / {len(RANDOM_STARTS)} seeded randomised starts and their mean time; robustness set: "
+             f"finished / {ROBUSTNESS_CASES} runs of `uturn_env.robustness.robustness_set` (randomised and doubled "
+             "starts, mass and yaw inertia +-10 %, tyre friction D +-5 %, 1 % sensor noise) and their mean time. "
              "DNF: the nominal run did not finish (reason in brackets).", ""]
     lines += summary_markdown(results)
     for cell in results:
@@ -244,7 +249,7 @@ def to_markdown(results: Sequence[CellResult]) -> str:
             lines += ["(no driver for this cell)", ""]
             continue
         lines += ["| driver | time [s] | gap OCP [%] | gap paper [%] | exit [km/h] | max \\|β\\| [°] | counter-steer "
-                  "| random starts | perturbed |",
+                  "| random starts | robustness set |",
                   "|---|---:|---:|---:|---:|---:|:---:|---:|---:|"]
         for r in cell.rows:
             time = _fmt(r.time_s, 3) if math.isfinite(r.time_s) else f"DNF ({r.termination})"
@@ -252,7 +257,7 @@ def to_markdown(results: Sequence[CellResult]) -> str:
                          f"| {_fmt(r.exit_speed_kmh, 1)} | {_fmt(r.max_drift_deg, 1)} "
                          f"| {'yes' if r.counter_steer else 'no'} "
                          f"| {_rate_time(r.random_finish_rate, len(RANDOM_STARTS), r.random_mean_time_s)} "
-                         f"| {_rate_time(r.perturbed_finish_rate, len(PERTURBATIONS), r.perturbed_mean_time_s)} |")
+                         f"| {_rate_time(r.robust_finish_rate, ROBUSTNESS_CASES, r.robust_mean_time_s)} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -306,7 +311,8 @@ def to_json(results: Sequence[CellResult]) -> str:
     """Rows (NaN as null) plus the test protocol; no time stamps, so an unchanged re-run writes identical files."""
     data = {
         "protocol": {"random_start": dict(RANDOM_START), "random_seeds": list(RANDOM_STARTS),
-                     "perturbations": [dataclasses.asdict(p) for p in PERTURBATIONS], "nominal_seed": 0},
+                     "robustness_set": [{**dataclasses.asdict(c), "model": dataclasses.asdict(c.model)}
+                                        for c in robustness_set()], "nominal_seed": 0},
         "rows": [{k: _json_value(v) for k, v in row.record().items()} for row in _rows(results)],
     }
     return json.dumps(data, indent=1) + "\n"

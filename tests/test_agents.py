@@ -22,49 +22,39 @@ def run_train(*args):
                           timeout=600)
 
 
-def test_train_smoke_and_resume(tmp_path):
+def test_sac_stage_smoke_resume_and_transfer(tmp_path):
     out = tmp_path / "run"
     common = ["--tyre", "2", "--layout", "rwd", "--out", str(out), "--no-progress", "--eval-freq", "150",
-              "--checkpoint-freq", "150"]
+              "--checkpoint-freq", "150", "--stage", "sac"]
     first = run_train(*common, "--timesteps", "300")
     assert first.returncode == 0, first.stderr[-2000:]
-    state = json.loads((out / "checkpoints" / "state.json").read_text())
-    assert state["timesteps"] == 300
-    config = json.loads((out / "config.json").read_text())
+    sac = out / "sac"
+    state = json.loads((sac / "checkpoints" / "state.json").read_text())
+    assert state["timesteps"] == 300 and state["cpu_s"] > 0
+    config = json.loads((sac / "config.json").read_text())
     assert config["tyre"] == 2 and config["layout"] == "rwd" and config["timesteps"] == 300
-    driver = agents.SACDriver(out / "final")
+    driver = agents.SACDriver(sac / "final")
     obs, _ = UTurnEnv(2, "rwd").reset(seed=0)
     assert driver(obs).shape == (2,)
-    again = run_train(*common, "--timesteps", "300")
-    assert again.returncode == 2 and "--resume" in again.stderr
     resumed = run_train(*common, "--timesteps", "500", "--resume")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "resuming" in resumed.stdout and "at 300 steps" in resumed.stdout
-    assert json.loads((out / "checkpoints" / "state.json").read_text())["timesteps"] == 500
-    rows = (out / "eval.csv").read_text().splitlines()
+    assert json.loads((sac / "checkpoints" / "state.json").read_text())["timesteps"] == 500
+    rows = (sac / "eval.csv").read_text().splitlines()
     assert len(rows) >= 4 and rows[0].startswith("time,")
     # transfer: a new cell starts from this run's weights (no gradient step before learning_starts)
     other = tmp_path / "transfer"
     moved = run_train("--tyre", "3", "--layout", "rwd", "--out", str(other), "--no-progress", "--timesteps", "20",
-                      "--init-from", str(out / "checkpoints" / "model.zip"))
+                      "--stage", "sac", "--init-from", str(sac / "checkpoints" / "model.zip"))
     assert moved.returncode == 0, moved.stderr[-2000:]
     import torch
 
-    source = torch.load(out / "final" / "policy.pt", weights_only=True)
-    copied = torch.load(other / "final" / "policy.pt", weights_only=True)
+    source = torch.load(sac / "final" / "policy.pt", weights_only=True)
+    copied = torch.load(other / "sac" / "final" / "policy.pt", weights_only=True)
     assert all(torch.equal(source[k], copied[k]) for k in source)
     bad = run_train("--tyre", "3", "--layout", "rwd", "--out", str(tmp_path / "t2"), "--no-progress",
-                    "--timesteps", "20", "--init-from", str(tmp_path / "nope.zip"))
+                    "--timesteps", "20", "--stage", "sac", "--init-from", str(tmp_path / "nope.zip"))
     assert bad.returncode == 2 and "does not exist" in bad.stderr
-
-
-def test_train_bad_arguments(tmp_path):
-    bad = run_train("--tyre", "7", "--layout", "awd", "--out", str(tmp_path / "x"))
-    assert bad.returncode == 2 and "unknown tyre 7" in bad.stderr
-    bad = run_train("--tyre", "1", "--layout", "4wd", "--out", str(tmp_path / "x"))
-    assert bad.returncode == 2 and "unknown layout '4wd'" in bad.stderr
-    missing = run_train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "none"), "--resume")
-    assert missing.returncode == 2 and "no checkpoint" in missing.stderr
 
 
 def test_config_resolution():
@@ -132,21 +122,16 @@ def test_demonstrations_replay_the_optimum():
         record(4, "fwd", 0, 0.1)
 
 
-def test_demo_variant_is_labelled_and_shipped_apart(tmp_path):
-    from agents.export import export
-
+def test_demo_variant_is_labelled(tmp_path):
     out = tmp_path / "demo"
     done = run_train("--tyre", "4", "--layout", "fwd", "--out", str(out), "--no-progress", "--timesteps", "40",
-                     "--demo-episodes", "2", "--bc-steps", "20", "--learning-starts", "0", "--eval-freq", "40")
+                     "--demo-episodes", "2", "--bc-steps", "20", "--learning-starts", "0", "--eval-freq", "40",
+                     "--stage", "sac")
     assert done.returncode == 0, done.stderr[-2000:]
     assert "demonstrations:" in done.stdout
-    summary = json.loads((out / "demos.json").read_text())
+    summary = json.loads((out / "sac" / "demos.json").read_text())
     assert summary["episodes"] == 2 and summary["transitions"] > 100
-    target = export(out, models=tmp_path / "models")
-    assert target == tmp_path / "models" / "sac-demo" / "tyre4_fwd"
-    meta = json.loads((target / "meta.json").read_text())
-    assert meta["variant"] == "sac-demo" and meta["uses_ocp_data"] is True
-    assert "--demo-episodes 2" in meta["command"] and "--learning-starts 0" in meta["command"]
+    assert agents.SACDriver(out / "sac" / "final").config.variant == "sac-demo"
     with pytest.raises(ValueError, match="unknown driver variant"):
         agents.model_folder(4, "fwd", "ppo")
 
@@ -200,35 +185,26 @@ def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env
     assert not finished[1].any() and np.all((costs[1] >= 20.0) & (costs[1] <= 30.0))
 
 
-def test_finetune_writes_a_loadable_driver_resumes_and_ships_apart(tmp_path):
-    from agents.export import export
-    from agents.finetune import finetune
+def test_finetune_writes_a_loadable_driver_and_resumes(tmp_path):
+    from agents.finetune import ESConfig, finetune
 
     out = tmp_path / "es"
-    kwargs = {"iterations": 2, "population": 4, "starts": 2, "eval_every": 1, "eval_starts": 2, "log": lambda _: None}
-    first = finetune(4, "fwd", out, **kwargs)
+    small = {"iterations": 2, "population": 4, "starts": 2, "eval_every": 1, "eval_starts": 2, "robust": False}
+    first = finetune(4, "fwd", out, config=ESConfig(**small), log=lambda _: None)
     assert first["finish_rate"] == 1.0 and (out / "best" / "policy.pt").exists()
     rows = (out / "es.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
-    finetune(4, "fwd", out, **{**kwargs, "iterations": 3}, resume=True)
+    finetune(4, "fwd", out, config=ESConfig(**{**small, "iterations": 3}), resume=True, log=lambda _: None)
     assert (out / "es.csv").read_text().splitlines()[-1].split(",")[0] == "3"
     with pytest.raises(FileExistsError, match="already holds a run"):
-        finetune(4, "fwd", out, **kwargs)
+        finetune(4, "fwd", out, config=ESConfig(**small))
     with pytest.raises(ValueError, match="population must be even"):
-        finetune(4, "fwd", tmp_path / "odd", **{**kwargs, "population": 3})
+        finetune(4, "fwd", tmp_path / "odd", config=ESConfig(**{**small, "population": 3}))
     with pytest.raises(ValueError, match="sigma must be a number > 0"):
-        finetune(4, "fwd", tmp_path / "sig", **{**kwargs, "sigma": -1.0})
-    target = export(out, models=tmp_path / "models")
-    assert target == tmp_path / "models" / "sac-es" / "tyre4_fwd"
-    meta = json.loads((target / "meta.json").read_text())
-    assert meta["variant"] == "sac-es" and meta["uses_ocp_data"] is False
-    assert "python -m agents.finetune --tyre 4 --layout fwd --from models/tyre4_fwd" in meta["command"]
-    loaded = agents.SACDriver(target)
+        finetune(4, "fwd", tmp_path / "sig", config=ESConfig(**{**small, "sigma": -1.0}))
+    loaded = agents.SACDriver(out / "best")
     episode = rollout(UTurnEnv(**loaded.config.env_kwargs()), loaded, seed=0)
     assert episode.finished
-    bad = subprocess.run([sys.executable, "-m", "agents.finetune", "--tyre", "9", "--layout", "awd"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "unknown tyre 9" in bad.stderr
 
 
 def test_es_gradient_and_adam_descend_a_quadratic():
@@ -255,19 +231,23 @@ def test_es_gradient_and_adam_descend_a_quadratic():
     assert cost(theta) < 0.01 * cost(np.zeros(20))
 
 
-def test_model_spread_drives_the_starts_on_the_nominal_and_four_corner_models():
-    from agents.finetune import start_groups
-    from uturn_env import TYRES, Vehicle
+def test_robust_iterations_mix_the_nominal_start_with_envelope_models():
+    from agents.finetune import TRAINING_ENVELOPE, ESConfig, iteration_starts, training_models
 
-    assert [(p.name, index) for p, index in start_groups(6, 0.0)] == [("nominal", [0, 1, 2, 3, 4, 5])]
-    groups = start_groups(6, 0.05)
-    assert [index for _, index in groups] == [[0, 5], [1], [2], [3], [4]]
-    scales = sorted((round(p.mass_scale, 6), round(p.friction_scale, 6)) for p, _ in groups[1:])
-    assert scales == [(0.95, 0.95), (0.95, 1.05), (1.05, 0.95), (1.05, 1.05)]
-    kwargs = groups[1][0].env_kwargs(2)
-    assert kwargs["tyre"].D == pytest.approx(0.95 * TYRES[2].D) and kwargs["tyre"].B == TYRES[2].B
-    assert kwargs["vehicle"].mass == pytest.approx(0.95 * Vehicle().mass)
-    from agents.finetune import finetune
-
-    with pytest.raises(ValueError, match="model_spread must be a number in"):
-        finetune(2, "fwd", Path("/nonexistent/x"), model_spread=0.7)
+    config = ESConfig(starts=6, nominal_starts=1, model_pool=16, models_per_iteration=2)
+    for iteration in range(20):
+        starts = iteration_starts(np.random.default_rng([0, iteration]), config)
+        models = [m for m, _ in starts]
+        assert models[0] == -1 and all(0 <= m < 16 for m in models[1:])
+        assert len(set(models[1:])) == 2  # two pool models per iteration, alternating over the other starts
+    plain = iteration_starts(np.random.default_rng(0), ESConfig(robust=False))
+    assert [m for m, _ in plain] == [-2] * 6
+    pool = training_models(TRAINING_ENVELOPE, 64, seed=0)
+    assert len({p.name for p in pool}) == 64
+    for p in pool:  # inside the training box: mass / inertia +-12 %, D +-6 %
+        assert abs(p.mass_scale - 1) <= 0.12 and abs(p.inertia_scale - 1) <= 0.12
+        assert abs(p.friction_scale - 1) <= 0.06
+    assert max(p.friction_scale for p in pool) > 1.04 and min(p.friction_scale for p in pool) < 0.96
+    assert training_models(TRAINING_ENVELOPE, 3, seed=1) != training_models(TRAINING_ENVELOPE, 3, seed=0)
+    with pytest.raises(ValueError, match="nominal_starts must be"):
+        ESConfig(starts=2, nominal_starts=3).check()

@@ -86,7 +86,7 @@ def test_reference_row_values(board) -> None:
     assert ref["termination"] == "finished"
     assert ref["time_s"] > leaderboard.TABLE4[CELL][0]  # nobody beats the paper's optimum by much
     assert ref["gap_paper_pct"] == pytest.approx(100 * (ref["time_s"] / leaderboard.TABLE4[CELL][0] - 1))
-    assert ref["random_finish_rate"] >= 0.5 and ref["perturbed_finish_rate"] >= 0.5
+    assert ref["random_finish_rate"] >= 0.5 and ref["robust_finish_rate"] >= 0.5
     # the row is the env's own rollout of the nominal start, in the table's units
     from uturn_env import UTurnEnv
     from uturn_env.drivers import PathFollower
@@ -106,7 +106,7 @@ def test_bad_driver_scores_worse_than_reference(board) -> None:
     bad, ref = rows["bad"], rows["reference"]
     assert bad["termination"] != "finished" and bad["time_s"] is None
     assert bad["random_finish_rate"] == 0.0 < ref["random_finish_rate"]
-    assert bad["perturbed_finish_rate"] == 0.0 < ref["perturbed_finish_rate"]
+    assert bad["robust_finish_rate"] == 0.0 < ref["robust_finish_rate"]
     assert list(rows).index("bad") > list(rows).index("reference")  # ranked below
 
 

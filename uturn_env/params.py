@@ -210,15 +210,20 @@ def make_model(tyre: TyreLike, layout: LayoutLike, vehicle: Vehicle | None = Non
 
 @dataclass(frozen=True)
 class Perturbation:
-    """A variation of a cell's model: vehicle mass and tyre peak friction D scaled (the leaderboard's robustness test
-    models, and the optional training models of the ES fine-tuning)."""
+    """A variation of a cell's model: vehicle mass, yaw inertia and tyre peak friction D scaled (the robustness test
+    models of the leaderboard, :mod:`uturn_env.robustness`, and the randomised training models of the drivers)."""
 
     name: str
     mass_scale: float = 1.0
     friction_scale: float = 1.0
+    inertia_scale: float = 1.0
 
-    def env_kwargs(self, tyre: int) -> dict[str, Any]:
+    def __post_init__(self) -> None:
+        _check_finite(self, positive=("mass_scale", "friction_scale", "inertia_scale"))
+
+    def env_kwargs(self, tyre: TyreLike) -> dict[str, Any]:
         """``tyre`` and ``vehicle`` arguments of :class:`uturn_env.UTurnEnv` for this variation of surface ``tyre``."""
-        base = get_tyre(tyre)
+        base, vehicle = get_tyre(tyre), Vehicle()
         return {"tyre": replace(base, D=base.D * self.friction_scale),
-                "vehicle": Vehicle(mass=Vehicle().mass * self.mass_scale)}
+                "vehicle": replace(vehicle, mass=vehicle.mass * self.mass_scale,
+                                   yaw_inertia=vehicle.yaw_inertia * self.inertia_scale)}

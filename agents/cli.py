@@ -1,0 +1,112 @@
+"""``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, then robust ES).
+
+    python train.py --tyre 4 --layout awd                 # the whole pipeline -> runs/tyre4_awd/driver
+    python train.py --tyre 4 --layout awd --resume        # continue after a kill, at whatever stage it reached
+    python train.py --tyre 4 --layout awd --seed 3        # another seed -> runs/tyre4_awd_seed3
+    python train.py --tyre 4 --layout awd --stage sac     # the SAC stage only
+    python train.py --tyre 4 --layout awd --stage es --from models/tyre4_awd   # ES on a given driver
+    python -m agents.export runs/tyre4_awd                # ship it into models/
+
+``train.py`` at the top of the repository calls :func:`main`. Stages and folders: see ``agents/pipeline.py``.
+Every field of the SAC configuration (``agents.config.TrainConfig``,
+defaults per cell in ``agents/sac.toml``) and of the ES configuration (``agents.finetune.ESConfig``, prefixed
+``--es-``) is a flag, generated from the dataclasses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import MISSING, fields
+from pathlib import Path
+from typing import Any
+
+FIXED = {"tyre", "layout"}  # own flags with help text
+ES_SKIP = {"envelope"}  # not a command-line value
+
+
+def _flag_type(default: Any) -> dict[str, Any]:
+    if isinstance(default, bool):
+        return {"action": argparse.BooleanOptionalAction}
+    if isinstance(default, int):
+        return {"type": int}
+    if isinstance(default, float):
+        return {"type": float}
+    if isinstance(default, list):
+        return {"type": int, "nargs": "+"}
+    return {"type": str}
+
+
+def _default(f: Any) -> Any:
+    return f.default_factory() if f.default is MISSING else f.default
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .config import TrainConfig
+    from .finetune import ESConfig
+
+    p = argparse.ArgumentParser(prog="python train.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tyre", type=int, default=4, help="road surface: 1 dry, 2 wet, 3 dirt, 4 gravel (default 4)")
+    p.add_argument("--layout", default="awd", help="drivetrain: fwd, rwd or awd (default awd)")
+    p.add_argument("--stage", default="all", choices=("all", "sac", "es"), help="which stage(s) to run (default all)")
+    p.add_argument("--from", dest="source", help="with --stage es: the driver folder to fine-tune")
+    p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
+    sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; defaults: agents/sac.toml)")
+    for f in fields(TrainConfig):
+        if f.name not in FIXED:
+            sac.add_argument(f"--{f.name.replace('_', '-')}", dest=f"sac_{f.name}", default=None,
+                             help=f"(default from agents/sac.toml, else {_default(f)!r})", **_flag_type(_default(f)))
+    es = p.add_argument_group("ES stage (agents.finetune.ESConfig)")
+    for f in fields(ESConfig):
+        if f.name not in ES_SKIP:
+            es.add_argument(f"--es-{f.name.replace('_', '-')}", dest=f"es_{f.name}", default=None,
+                            help=f"(default {_default(f)!r}{', the run seed' if f.name == 'seed' else ''})",
+                            **_flag_type(_default(f)))
+    return p
+
+
+def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any]:
+    """Command line -> (arguments, SAC TrainConfig, ESConfig); exits with status 2 and a clear message on bad
+    values."""
+    from .config import resolve
+    from .finetune import ESConfig
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    values = vars(args)
+    try:
+        sac = resolve(args.tyre, args.layout, {k[4:]: v for k, v in values.items() if k.startswith("sac_")})
+        es_values = {k[3:]: v for k, v in values.items() if k.startswith("es_") and v is not None}
+        es = ESConfig(**{"seed": sac.seed, **es_values})
+        es.check()
+    except (ValueError, TypeError) as err:
+        parser.error(str(err))  # exit status 2
+    return args, sac, es
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .pipeline import STAGES, run, run_name
+
+    args, sac, es = parse(argv)
+    stages = STAGES if args.stage == "all" else (args.stage,)
+    out = args.out or Path("runs") / run_name(sac.tyre, sac.layout, sac.seed)
+    try:
+        state = run(sac, es, out, stages=stages, source=args.source, resume=args.resume,
+                    progress=not args.no_progress)
+    except (FileExistsError, FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    driver = state.get("driver")
+    if driver:
+        print(f"done: driver in {out / 'driver'} ({driver['cpu_seconds'] / 60:.1f} CPU-min); "
+              f"ship it with: python -m agents.export {out}")
+    else:
+        print(f"done: {', '.join(stages)} in {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

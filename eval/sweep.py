@@ -1,0 +1,242 @@
+"""Cells x seeds of the training pipeline as Ray tasks, and the seed table of the results.
+
+    python -m eval.sweep --cells 1-awd,2-fwd,3-rwd,4-awd --seeds 0,1,2          # local Ray, every core
+    python -m eval.sweep --cells all --seeds 0-9 --address ray://head:10001       # an existing Ray cluster
+    python -m eval.sweep --report-only                                           # rewrite the tables from runs
+
+Each (cell, seed) is one Ray task of one CPU running exactly ``python train.py --tyre T --layout L --seed S``
+(in-process, ``agents.cli.main``) into ``<runs>/tyre<T>_<layout>[_seed<S>]`` (``--train-args`` appends options,
+e.g. a smaller budget for a quick look). A finished (cell, seed) is not redone and an interrupted one resumes
+from its checkpoints, so re-running the same command completes a sweep. Every node of a cluster needs the package
+installed (``pip install ".[train,sweep]"``) and the runs folder on a shared path.
+
+Per finished run: the nominal gap to the optimum, whether the nominal run finished, the finish rate on the
+robustness set (:func:`uturn_env.robustness.robustness_set`), CPU and wall seconds. Writes ``<out>/seeds.json``
+(one row per run) and ``<out>/seeds.md``: per cell the median, min/max and a 95 % bootstrap CI of the median gap,
+and across cells the interquartile mean (IQM) of the gaps with its 95 % stratified bootstrap CI (rliable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.config import write_atomic
+from agents.pipeline import DRIVER, STATE, run_name
+from eval.leaderboard import RESULTS, parse_cells
+
+RUNS = Path("runs")
+ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
+              "command", "run")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` or ``"0-9"`` (or a mix) -> sorted distinct seeds >= 0."""
+    seeds: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ValueError
+                seeds.update(range(lo, hi + 1))
+            else:
+                seeds.add(int(part))
+        except ValueError:
+            raise ValueError(f"bad --seeds item {part!r}: use integers >= 0, e.g. 0,1,2 or 0-9") from None
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--seeds must name integers >= 0, got {text!r}")
+    return sorted(seeds)
+
+
+def run_one(tyre: int, layout: str, seed: int, runs: str, train_args: Sequence[str] = ()) -> dict[str, Any]:
+    """One (cell, seed): the pipeline (resumed if a run folder exists), then its row. Runs inside a Ray worker."""
+    from agents.cli import main
+
+    run_dir = Path(runs) / run_name(tyre, layout, seed)
+    state_file = run_dir / STATE
+    state = json.loads(state_file.read_text()) if state_file.exists() else {}
+    if "driver" not in state:
+        argv = ["--tyre", str(tyre), "--layout", layout, "--seed", str(seed), "--out", str(run_dir),
+                "--no-progress", *train_args]
+        if run_dir.exists() and any(run_dir.iterdir()):
+            argv.append("--resume")
+        code = main(argv)
+        if code:
+            raise RuntimeError(f"train.py {' '.join(argv)} exited with status {code}")
+    return row_of(run_dir)
+
+
+def row_of(run_dir: Path) -> dict[str, Any]:
+    """The seed-table row of a finished run folder (robustness set evaluated once, then cached)."""
+    from agents import SACDriver
+    from uturn_env.robustness import robustness_set
+
+    state = json.loads((run_dir / STATE).read_text())
+    meta = state["driver"]
+    cached = run_dir / "robustness.json"
+    if cached.exists():
+        robust = json.loads(cached.read_text())
+    else:
+        from eval.leaderboard import robustness_runs
+
+        driver = SACDriver(run_dir / DRIVER)
+        episodes = robustness_runs(driver, int(state["tyre"]), str(state["layout"]), robustness_set())
+        robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes)}
+        write_atomic(cached, json.dumps(robust))
+    result = meta["result"]
+    gap = result.get("gap_percent")
+    finished = result.get("termination") == "finished"
+    return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
+            "gap_pct": float(gap) if finished and gap is not None else math.nan, "finished": finished,
+            "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
+            "wall_seconds": meta["wall_seconds"], "command": meta["command"], "run": str(run_dir)}
+
+
+def sweep(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path, address: str | None = None,
+          train_args: Sequence[str] = (), log: Any = print) -> list[dict[str, Any]]:
+    """Run every (cell, seed) as a Ray task (one CPU each); returns their rows as they are."""
+    import ray
+
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}})
+    task = ray.remote(num_cpus=1, max_retries=1)(run_one)
+    pending = {task.remote(t, lay, s, str(runs), list(train_args)): (t, lay, s) for t, lay in cells for s in seeds}
+    log(f"{len(pending)} runs on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs)")
+    rows = []
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        tyre, layout, seed = pending.pop(done[0])
+        try:
+            row = ray.get(done[0])
+        except Exception as err:  # noqa: BLE001 - one failed run must not lose the others
+            log(f"tyre {tyre} {layout} seed {seed}: failed: {err}")
+            continue
+        rows.append(row)
+        log(f"tyre {tyre} {layout} seed {seed}: gap {row['gap_pct']:+.2f} %, robustness set "
+            f"{100 * row['robust_finish_rate']:.0f} %, {row['cpu_seconds'] / 60:.1f} CPU-min")
+    return rows
+
+
+def collect(runs: Path, cells: Sequence[tuple[int, str]] | None = None) -> list[dict[str, Any]]:
+    """The rows of every finished pipeline run under ``runs`` (optionally only some cells), sorted."""
+    rows = []
+    for state_file in sorted(Path(runs).glob(f"*/{STATE}")):
+        state = json.loads(state_file.read_text())
+        if "driver" not in state or state.get("command") is None:
+            continue  # unfinished, or not a from-scratch pipeline run
+        if cells is not None and (int(state["tyre"]), str(state["layout"])) not in cells:
+            continue
+        rows.append(row_of(state_file.parent))
+    return sorted(rows, key=lambda r: (r["tyre"], r["layout"], r["seed"]))
+
+
+def bootstrap_ci(values: Sequence[float], statistic: Any = np.median, reps: int = 10000,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap 95 % CI of ``statistic`` over ``values``."""
+    data = np.asarray(values, dtype=float)
+    rng = np.random.default_rng(seed)
+    stats = statistic(data[rng.integers(0, len(data), (reps, len(data)))], axis=1)
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float, float, float] | None:
+    """IQM of the gaps across cells and seeds and its 95 % stratified bootstrap CI (rliable); needs the same
+    number of finished seeds in every cell (the smallest count is used)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    by_cell: dict[tuple[int, str], list[float]] = {}
+    for r in rows:
+        if math.isfinite(r["gap_pct"]):
+            by_cell.setdefault((r["tyre"], r["layout"]), []).append(r["gap_pct"])
+    if not by_cell:
+        return None
+    n = min(len(v) for v in by_cell.values())
+    scores = np.array([v[:n] for v in by_cell.values()]).T  # (runs, tasks)
+    point, interval = rly.get_interval_estimates({"gap": scores}, lambda x: np.array([metrics.aggregate_iqm(x)]),
+                                                 reps=reps)
+    return float(point["gap"][0]), float(interval["gap"][0, 0]), float(interval["gap"][1, 0])
+
+
+def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    lines = ["# Seeds: the training pipeline over seeds", "",
+             "Made by `python -m eval.sweep` (each run exactly `python train.py --tyre T --layout L --seed S`, "
+             "one CPU, as a Ray task). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
+             "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
+             "the median (10 000 resamples).", "",
+             "| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    cells = sorted({(r["tyre"], r["layout"]) for r in rows})
+    for tyre, layout in cells:
+        mine = [r for r in rows if (r["tyre"], r["layout"]) == (tyre, layout)]
+        gaps = [r["gap_pct"] for r in mine if math.isfinite(r["gap_pct"])]
+        seeds = ", ".join(str(r["seed"]) for r in mine)
+        robust = f"{100 * np.mean([r['robust_finish_rate'] for r in mine]):.0f} %"
+        cpu = f"{np.median([r['cpu_seconds'] for r in mine]) / 60:.1f}"
+        if gaps:
+            lo, hi = bootstrap_ci(gaps)
+            lines.append(f"| {tyre}-{layout} | {seeds} | {np.median(gaps):+.2f} | {min(gaps):+.2f} / {max(gaps):+.2f}"
+                         f" | [{lo:+.2f}, {hi:+.2f}] | {robust} | {cpu} |")
+        else:
+            lines.append(f"| {tyre}-{layout} | {seeds} | DNF | - | - | {robust} | {cpu} |")
+    iqm = iqm_with_ci(rows)
+    if iqm is not None:
+        lines += ["", f"Across cells: IQM of the gap {iqm[0]:+.2f} % (95 % stratified bootstrap CI "
+                      f"[{iqm[1]:+.2f}, {iqm[2]:+.2f}] %, rliable), {len(rows)} runs in {len(cells)} cells."]
+    lines += ["", "| cell | seed | gap [%] | robustness set | CPU-min | wall-min | run |",
+              "|---|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        gap = f"{r['gap_pct']:+.2f}" if math.isfinite(r["gap_pct"]) else "DNF"
+        lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {gap} | {100 * r['robust_finish_rate']:.0f} % | "
+                     f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | {r['run']} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(rows: Sequence[dict[str, Any]], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "seeds.json", json.dumps([{k: r[k] for k in ROW_FIELDS} for r in rows], indent=2,
+                                                default=float))
+    write_atomic(out / "seeds.md", to_markdown(rows))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m eval.sweep", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cells", default="1-awd,2-fwd,3-rwd,4-awd", help="cells, e.g. 4-awd,1-fwd or all")
+    p.add_argument("--seeds", default="0,1,2", help="seeds, e.g. 0,1,2 or 0-9 (default 0,1,2)")
+    p.add_argument("--address", help="address of an existing Ray cluster (default: start Ray locally)")
+    p.add_argument("--runs", type=Path, default=RUNS, help="folder of the run folders (default runs/)")
+    p.add_argument("--out", type=Path, default=RESULTS, help="where seeds.{md,json} go (default results/)")
+    p.add_argument("--train-args", default="", help="extra train.py options for every run, quoted")
+    p.add_argument("--report-only", action="store_true", help="no training: tables from the finished runs")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cells = parse_cells(args.cells)
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        parser.error(str(err))
+    if not args.report_only:
+        sweep(cells, seeds, args.runs, args.address, shlex.split(args.train_args))
+    rows = [r for r in collect(args.runs, cells) if r["seed"] in seeds]
+    write_tables(rows, args.out)
+    print(to_markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""train.py as the whole pipeline (SAC, then robust ES): a tiny run, resume at every stage, provenance, shipping."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import agents
+from uturn_env import UTurnEnv
+from uturn_env.evaluation import rollout
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_SAC = ["--timesteps", "400", "--learning-starts", "100", "--eval-freq", "200", "--checkpoint-freq", "200",
+            "--eval-starts", "1"]
+TINY_ES = ["--es-iterations", "2", "--es-eval-every", "1", "--es-eval-starts", "2", "--es-model-pool", "2",
+           "--es-population", "4", "--es-starts", "3"]
+
+
+def train(*args):
+    return subprocess.run([sys.executable, "train.py", *args, "--no-progress"], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline") / "run"
+    done = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return out, done
+
+
+def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
+    out, done = tiny_run
+    assert "stage sac:" in done.stdout and "stage es:" in done.stdout
+    assert "nan" not in done.stdout.lower()  # an evaluation that does not finish prints DNF (reason)
+    meta = json.loads((out / "driver" / "meta.json").read_text())
+    assert meta["command"] == "python train.py --tyre 2 --layout fwd"  # the flags of a tiny run are not recorded
+    assert meta["from_scratch"] is True and meta["uses_ocp_data"] is False and meta["variant"] == "sac-es"
+    stages = meta["stages"]
+    assert stages["sac"]["env_steps"] == 400
+    assert stages["es"]["iterations"] == 2 and stages["es"]["episodes"] == 2 * 4 * 3  # iterations x pop x starts
+    assert stages["es"]["env_steps"] >= stages["es"]["episodes"]  # every episode is at least one step
+    assert meta["cpu_seconds"] == pytest.approx(stages["sac"]["cpu_seconds"] + stages["es"]["cpu_seconds"], abs=0.2)
+    assert 0 < stages["sac"]["cpu_seconds"] and 0 < stages["es"]["cpu_seconds"]
+    assert meta["wall_seconds"] >= 0.5 * meta["cpu_seconds"]
+    assert meta["threads"]["torch_threads"] == 1 and meta["git_commit"]
+    driver = agents.SACDriver(out / "driver")
+    episode = rollout(UTurnEnv(2, "fwd"), driver, seed=0)
+    assert episode.termination == driver.meta["termination"]  # result.json is the driver's own nominal run
+
+
+def test_resume_of_a_finished_run_says_so(tiny_run):
+    out, _ = tiny_run
+    again = train("--tyre", "2", "--layout", "fwd", "--out", str(out), "--resume", *TINY_SAC, *TINY_ES)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "stage sac: already done" in again.stdout and "stage es: already done" in again.stdout
+    refused = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES)
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+
+
+def test_resume_continues_the_stage_it_reached(tmp_path):
+    out = tmp_path / "run"
+    first = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--stage", "sac", *TINY_SAC)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert not (out / "es").exists() and not (out / "driver").exists()
+    # like a kill after the SAC checkpoint: a larger budget continues SAC, then runs ES
+    longer = [*TINY_SAC]
+    longer[1] = "600"
+    resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert "resuming" in resumed.stdout and "at 400 steps" in resumed.stdout
+    state = json.loads((out / "pipeline.json").read_text())
+    assert state["stages"]["sac"]["env_steps"] == 600 and state["stages"]["es"]["iterations"] == 2
+    more = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer,
+                 *TINY_ES[:1], "3", *TINY_ES[2:])
+    assert more.returncode == 0, more.stderr[-3000:]
+    assert "stage sac: already done" in more.stdout and "resuming" in more.stdout
+    rows = (out / "es" / "es.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
+    assert json.loads((out / "driver" / "meta.json").read_text())["stages"]["es"]["iterations"] == 3
+
+
+def test_sac_budget_already_reached_is_reported_not_a_crash(tiny_run, capsys):
+    from agents.config import load_config
+    from agents.training import train as train_sac
+
+    out, _ = tiny_run
+    config = load_config(out / "sac" / "config.json")
+    summary = train_sac(config, out / "sac", resume=True, progress_bar=False)
+    assert "already reached" in capsys.readouterr().out
+    assert summary["env_steps"] == 400
+
+
+def test_export_ships_both_stages_of_a_from_scratch_run(tiny_run, tmp_path):
+    from agents.export import export
+
+    out, _ = tiny_run
+    written = export(out, models=tmp_path / "models")
+    assert written == [tmp_path / "models" / "sac-es" / "tyre2_fwd", tmp_path / "models" / "tyre2_fwd"]
+    es_meta = json.loads((written[0] / "meta.json").read_text())
+    sac_meta = json.loads((written[1] / "meta.json").read_text())
+    assert es_meta["command"] == sac_meta["command"] == "python train.py --tyre 2 --layout fwd"
+    assert sac_meta["variant"] == "sac" and es_meta["variant"] == "sac-es"
+    assert agents.SACDriver(written[1]).config.layout == "fwd"
+
+
+def test_export_refuses_a_stage_only_run(tmp_path):
+    from agents.export import export
+
+    out = tmp_path / "sac_only"
+    done = train("--tyre", "1", "--layout", "awd", "--out", str(out), "--stage", "sac", *TINY_SAC)
+    assert done.returncode == 0, done.stderr[-3000:]
+    with pytest.raises(ValueError, match="has not finished"):
+        export(out, models=tmp_path / "models")
+
+
+def test_bad_arguments_are_clear_errors(tmp_path):
+    bad = train("--tyre", "7", "--layout", "awd", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown tyre 7" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "4wd", "--out", str(tmp_path / "x"))
+    assert bad.returncode == 2 and "unknown layout '4wd'" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--es-population", "5")
+    assert bad.returncode == 2 and "population must be even" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--stage", "es")
+    assert bad.returncode == 2 and "--from" in bad.stderr
+    missing = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "none"), "--resume")
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
+
+
+def test_results_print_dnf_with_the_reason():
+    from agents.training import format_result
+
+    assert format_result({"time": math.nan, "gap_percent": math.nan, "termination": "off_road"}) == "DNF (off_road)"
+    assert format_result({"time": 7.0, "gap_percent": 1.234, "termination": "finished"}) == "7.000 s (+1.23 %)"
