@@ -174,7 +174,9 @@ class ESConfig:
     start on the cell's own model, each other one a start from the envelope's box on a model drawn from a pool of
     ``model_pool`` models sampled inside the envelope (fixed per run seed; ``models_per_iteration`` of them per
     iteration, as few batched rollouts are cheaper than many), with sensor noise. The evaluations
-    that pick the kept actor then use ``eval_starts`` validation cases drawn the same way (other seeds)."""
+    that pick the kept actor then use ``eval_starts`` validation cases drawn the same way (other seeds). The first
+    ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
+    faster progress from a slow actor); the robust starts come after."""
 
     iterations: int = 2000
     population: int = 48
@@ -189,6 +191,7 @@ class ESConfig:
     model_pool: int = 16
     models_per_iteration: int = 2
     nominal_starts: int = 1
+    plain_iterations: int = 0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -202,6 +205,9 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
+        if isinstance(self.plain_iterations, bool) or not (isinstance(self.plain_iterations, int)
+                                                           and self.plain_iterations >= 0):
+            raise ValueError(f"plain_iterations must be an integer >= 0, got {self.plain_iterations!r}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
@@ -226,12 +232,12 @@ def validation_cases(envelope: Envelope, count: int) -> list[Case]:
                  envelope.start_options(), envelope.obs_noise) for k in range(count)]
 
 
-def iteration_starts(rng: np.random.Generator, config: ESConfig) -> list[tuple[int, int]]:
+def iteration_starts(rng: np.random.Generator, config: ESConfig, iteration: int = 0) -> list[tuple[int, int]]:
     """(model, start seed) of each start of one iteration: model -1 is the cell's own model from the Table 3 start,
     j >= 0 the pool model j from an envelope start (robust runs); without ``robust`` all are RANDOM_START on the
-    cell's own model (model -2)."""
+    cell's own model (model -2), as in the first ``plain_iterations`` of a robust run."""
     seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, config.starts)]
-    if not config.robust:
+    if not config.robust or iteration < config.plain_iterations:
         return [(-2, s) for s in seeds]
     models = rng.choice(config.model_pool, size=min(config.models_per_iteration, config.model_pool), replace=False)
     return [(-1 if k < config.nominal_starts else int(models[(k - config.nominal_starts) % len(models)]), seeds[k])
@@ -363,7 +369,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         eps = rng.standard_normal((half, vector.size))
         thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])
         batched = BatchedActor(vector.split(thetas))
-        starts = iteration_starts(rng, es)
+        starts = iteration_starts(rng, es, iteration)
         costs = np.zeros((len(thetas), len(starts)))
         finished = np.zeros((len(thetas), len(starts)), dtype=bool)
         for model in sorted({m for m, _ in starts}):
