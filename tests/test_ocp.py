@@ -51,13 +51,29 @@ def test_parametric_equations_equal_the_numeric_ones() -> None:
     np.testing.assert_allclose(np.asarray(f(state, ocp.parameter_values(model))).ravel(), numeric, rtol=1e-12)
 
 
+def test_solver_reproduces_the_shipped_optima_cold_and_warm() -> None:
+    """CI checks the solver itself, not only the shipped files: gravel AWD cold (coarse mesh from the friction
+    guess, then the final mesh) and gravel RWD warm-started from it, as ``solve_all`` chains them, land on the
+    shipped optima (written by ``python -m eval.solve_ocp --all``) within 0.05 %."""
+    results = ocp.solve_all([(4, "awd"), (4, "rwd")])
+    assert ocp.WARM_FROM[(4, "rwd")] == (4, "awd")  # so the second cell is the warm one
+    for cell, result in results.items():
+        shipped = ocp.load_optimum(*cell)
+        assert result.success, (cell, result.status)
+        assert result.manoeuvre_time == pytest.approx(shipped.manoeuvre_time, rel=5e-4), cell
+        assert result.exit_speed == pytest.approx(shipped.exit_speed, rel=5e-3), cell
+        # the same path, not only the same time: the lateral offset along the road within 5 cm
+        assert np.max(np.abs(result.state("sn") - np.interp(result.ss, shipped.ss, shipped.state("sn")))) < 0.05
+
+
 def test_one_build_serves_every_cell(coarse: ocp.OCPResult) -> None:
     builds = ocp.cache_info()
-    other = ocp.solve(2, "rwd", mesh=30, degree=2)  # same structure as the fixture: no new build
+    # same structure as the fixture: no new build (gravel RWD: ~40 iterations; wet RWD cold needs ~860)
+    other = ocp.solve(4, "rwd", mesh=30, degree=2)
     assert ocp.cache_info() == builds
     assert other.success, other.status
     assert abs(other.manoeuvre_time - coarse.manoeuvre_time) > 0.1  # a different cell, not the fixture's numbers
-    assert other.manoeuvre_time == pytest.approx(ocp.PAPER_TABLE4[(2, "rwd")][0], rel=0.03)
+    assert other.manoeuvre_time == pytest.approx(ocp.PAPER_TABLE4[(4, "rwd")][0], rel=0.03)
 
 
 def test_shipped_optima_reproduce_table4() -> None:
