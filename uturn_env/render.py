@@ -217,3 +217,51 @@ class Renderer:
         if self._window is not None:
             self._plt.close(self._window)
             self._window = None
+
+
+GHOST, GHOST_ALPHA = "#8a2be2", 0.45  # the second car: colour and opacity
+
+
+class GhostRenderer(Renderer):
+    """A :class:`Renderer` that also draws a second, translucent car and its path (e.g. the optimum as a ghost).
+
+    ``draw(z, path, time, ghost=z2, ghost_path=path2)``; without ``ghost`` the frame is the plain Renderer's. The
+    ghost is drawn under the car, placed by the same geometry, and ``label`` (if given) is a static caption in the
+    bottom-left corner. Off-screen only (no ``human`` window).
+    """
+
+    def __init__(self, road: Road, model: Model, label: str | None = None, color: str = GHOST,
+                 alpha: float = GHOST_ALPHA) -> None:
+        super().__init__(road, model, human=False)
+        self._ghost_body = Polygon(np.zeros((4, 2)), closed=True, fc=color, ec=color, lw=1.0, alpha=alpha, zorder=4.6,
+                                   animated=True)
+        self._ghost_wheels = [
+            Polygon(np.zeros((4, 2)), closed=True, fc=WHEEL, ec=WHEEL, lw=0.5, alpha=alpha, zorder=4.7, animated=True)
+            for _ in range(4)
+        ]
+        self._ghost_path = Line2D([], [], color=color, lw=1.5, ls=(0, (4, 3)), alpha=min(1.0, 2 * alpha), zorder=3.5,
+                                  animated=True)
+        self.ax.add_line(self._ghost_path)
+        for patch in (self._ghost_body, *self._ghost_wheels):
+            self.ax.add_patch(patch)
+        self._ghosts = (self._ghost_path, self._ghost_body, *self._ghost_wheels)
+        if label:
+            self.ax.text(0.012, 0.015, label, transform=self.ax.transAxes, fontsize=10, ha="left", va="bottom",
+                         zorder=8, bbox={"boxstyle": "round", "fc": "white", "ec": "0.5", "alpha": 0.85})
+            self.canvas.draw()  # the caption becomes part of the background
+            self._background = self.canvas.copy_from_bbox(self.figure.bbox)
+
+    def draw(self, z: np.ndarray, path: list[tuple[float, float]], time: float,
+             ghost: np.ndarray | None = None, ghost_path: list[tuple[float, float]] | None = None) -> np.ndarray:
+        """Frame with the car at ``z`` (path so far ``path``) and, if given, the ghost at ``ghost``."""
+        if ghost is not None:  # lay the ghost out with the car's own artists, then copy their outlines
+            self._update(np.asarray(ghost, dtype=float), list(ghost_path or []), time)
+            self._ghost_body.set_xy(self._body.get_xy())
+            for mine, theirs in zip(self._ghost_wheels, self._wheels):
+                mine.set_xy(theirs.get_xy())
+            self._ghost_path.set_data(*self._path.get_data())
+        self._update(np.asarray(z, dtype=float), path, time)
+        self.canvas.restore_region(self._background)
+        for artist in (*(self._ghosts if ghost is not None else ()), *self._moving):
+            self.ax.draw_artist(artist)
+        return np.asarray(self.canvas.buffer_rgba())[:, :, :3].copy()
