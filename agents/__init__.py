@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-MODELS = Path(__file__).resolve().parents[1] / "models"
+MODELS = Path(__file__).resolve().parent / "models"  # the shipped drivers, installed with the package
 
 
 class SACDriver:
