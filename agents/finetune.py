@@ -178,7 +178,7 @@ class ESConfig:
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
     faster progress from a slow actor); the robust starts come after."""
 
-    iterations: int = 2000
+    iterations: int = 3000
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -191,7 +191,7 @@ class ESConfig:
     model_pool: int = 16
     models_per_iteration: int = 2
     nominal_starts: int = 1
-    plain_iterations: int = 0
+    plain_iterations: int = 1200
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",

@@ -1,14 +1,14 @@
-"""What the training runs did: one row per run and a learning-curve figure, from ``runs/*/eval.csv``; the same for
-the evolution-strategies fine-tunings (``runs/*/es.csv``, :mod:`agents.finetune`).
+"""What the pipeline runs did, against CPU time: ``python -m eval.training_report [--runs runs] [--out results]``.
 
-    python -m eval.training_report [--runs runs] [--out results]
+For every finished or running pipeline run under ``runs/`` (``pipeline.json``, :mod:`agents.pipeline`): the SAC
+stage's evaluations (``sac/eval.csv``) and the ES stage's (``es/es.csv``) on one CPU-time axis (the ES stage's
+CPU seconds start where the SAC stage's end). At every evaluation the *kept* driver is the best so far under the
+shipping rule (finish every evaluation run first, then the nominal time; :func:`agents.training.score`), so the
+curve is what the run would ship if stopped there.
 
-Writes ``<out>/training.md`` (table: cell, start (scratch or transfer), envs, updates per transition, entropy target,
-steps, wall time, steps to the first finished evaluation, best deterministic time and its % gap to the optimum) and
-``<out>/training_curves.png`` (gap against steps, per cell). Also used for the models shipped under ``models/``
-(each holds the eval.csv of the run it came from). The fine-tunings go to ``<out>/finetune.md`` (cell, start,
-population x starts, sigma, step size, model spread, iterations, wall time, start and best gap, iteration of the
-best) and ``<out>/finetune_curves.png``.
+Writes ``<out>/training.md``: per run the CPU minutes of each stage, the kept gap after the SAC stage and at 10, 20,
+30, 45 and 60 CPU-minutes, the final gap and its evaluation finish rate; and ``<out>/training_curves.png`` (kept
+gap against CPU-minutes, one line per run).
 """
 
 from __future__ import annotations
@@ -18,130 +18,133 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any
 
-import matplotlib
+from agents.config import write_atomic
+from agents.pipeline import STATE
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from agents.config import load_config, repo_relative, write_atomic  # noqa: E402
-from agents.finetune import wall_seconds  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+MARKS = (10, 20, 30, 45, 60)  # [CPU-min]
 
 
-def read_run(run: Path) -> dict | None:
-    if not (run / "eval.csv").exists() or not (run / "config.json").exists():
-        return None
-    config = load_config(run / "config.json")
-    rows = list(csv.DictReader((run / "eval.csv").open()))
-    if not rows:
-        return None
-    steps = [int(r["timesteps"]) for r in rows]
-    times = [float(r["time"]) for r in rows]
-    gaps = [float(r["gap_percent"]) for r in rows]
-    finished = [s for s, t in zip(steps, times) if math.isfinite(t)]
-    best = min((t, g, s) for t, g, s in zip(times, gaps, steps) if math.isfinite(t)) if finished else None
-    return {"run": run.name, "config": config, "steps": steps, "gaps": gaps, "last_steps": steps[-1],
-            "wall_s": float(rows[-1]["wall_s"]), "first_finish": finished[0] if finished else None, "best": best}
+def _float(text: str | None) -> float:
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
+
+
+def curve(run: Path) -> list[dict[str, float]]:
+    """(cpu_min, stage, gap, finish_rate, kept_gap, kept_finish) per evaluation of a run, in order."""
+    points: list[dict[str, Any]] = []
+    sac_cpu = 0.0
+    sac_file = run / "sac" / "eval.csv"
+    if sac_file.exists():
+        for r in csv.DictReader(sac_file.open()):
+            sac_cpu = _float(r.get("cpu_s"))
+            points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(r["time"]),
+                           "gap": _float(r["gap_percent"]), "finish": _float(r["finish_rate"])})
+    es_file = run / "es" / "es.csv"
+    if es_file.exists():
+        for r in csv.DictReader(es_file.open()):
+            cpu = _float(r.get("cpu_s"))
+            points.append({"cpu": sac_cpu + (0.0 if math.isnan(cpu) else cpu), "stage": "es",
+                           "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
+                           "finish": _float(r["finish_rate"])})
+    best, kept = -math.inf, (math.nan, math.nan)
+    for p in points:
+        value = (p["finish"] if math.isfinite(p["finish"]) else 0.0) * 100.0 - (
+            p["time"] if math.isfinite(p["time"]) else 100.0)
+        if value > best:
+            best, kept = value, (p["gap"], p["finish"])
+        p["kept_gap"], p["kept_finish"] = kept
+        p["cpu_min"] = p["cpu"] / 60.0
+    return points
+
+
+def kept_at(points: list[dict[str, Any]], minutes: float) -> dict[str, Any] | None:
+    before = [p for p in points if p["cpu_min"] <= minutes]
+    return before[-1] if before and points[-1]["cpu_min"] >= minutes else None
+
+
+def _gap_text(point: dict[str, Any] | None) -> str:
+    if point is None:
+        return "-"
+    if not math.isfinite(point["kept_gap"]):
+        return "DNF"
+    rate = "" if point["kept_finish"] == 1.0 else f" ({100 * point['kept_finish']:.0f} %)"
+    return f"{point['kept_gap']:+.1f}{rate}"
 
 
 def report(runs_dir: Path, out: Path) -> str:
-    runs = [r for r in (read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()) if r]
-    lines = ["# Training runs", "", "Generated by `python -m eval.training_report` from each run's eval.csv "
-             "(deterministic evaluation on the nominal start every eval_freq steps).", "",
-             "| run | cell | start | n_envs | updates / transition | entropy target | steps | wall [min] | "
-             "first finish at | best time [s] | best gap [%] | at steps |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in runs:
-        c = r["config"]
-        start = "scratch" if not c.init_from else f"from {Path(c.init_from).parts[-3]}"
-        best = r["best"]
-        lines.append(f"| {r['run']} | {c.tyre}-{c.layout} | {start} | {c.n_envs} | "
-                     f"{c.gradient_steps / c.n_envs:.2g} | {c.target_entropy:g} | {r['last_steps']} | "
-                     f"{r['wall_s'] / 60:.0f} | {r['first_finish'] if r['first_finish'] is not None else '-'} | "
-                     + (f"{best[0]:.3f} | {best[1]:+.1f} | {best[2]} |" if best else "- | - | - |"))
+    runs = sorted(p.parent for p in Path(runs_dir).glob(f"*/{STATE}"))
+    lines = ["# Training runs against CPU time", "",
+             "Generated by `python -m eval.training_report` from each pipeline run's `sac/eval.csv` and `es/es.csv`. "
+             "Gap of the kept driver (best so far: every evaluation run finished first, then the nominal time) to "
+             "the cell's optimum, in %; in brackets the finish rate of its evaluation runs where below 100 %. "
+             "CPU minutes of the run's own process (one thread) and its compiler calls.", "",
+             "| run | command | SAC [CPU-min] | ES [CPU-min] | after SAC | "
+             + " | ".join(f"{m} min" for m in MARKS) + " | final | final finish |",
+             "|---|---|---:|---:|---:|" + "---:|" * len(MARKS) + "---:|---:|"]
+    curves = {}
+    for run in runs:
+        state = json.loads((run / STATE).read_text())
+        points = curve(run)
+        if not points:
+            continue
+        curves[run.name] = points
+        stages = state.get("stages", {})
+        sac_min = (stages.get("sac") or {}).get("cpu_seconds", math.nan) / 60.0
+        es_min = (stages.get("es") or {}).get("cpu_seconds", math.nan) / 60.0
+        after_sac = [p for p in points if p["stage"] == "sac"]
+        marks = [_gap_text(kept_at(points, m)) for m in MARKS]
+        last = points[-1]
+        done = "driver" in state
+        lines.append(f"| {run.name} | {state.get('command') or 'stages ' + ','.join(state.get('stages_requested', []))}"
+                     f" | {sac_min:.1f} | {es_min:.1f}{'' if done else ' (running)'} | "
+                     f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
+                     + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "training.md", text)
-    curves_figure([(r["run"], r["steps"], r["gaps"]) for r in runs], "environment steps of the run",
-                  out / "training_curves.png", marker=".")
+    if curves:
+        _plot(curves, out / "training_curves.png")
     return text
 
 
-def curves_figure(curves: list[tuple[str, list, list]], xlabel: str, path: Path, marker: str | None = None,
-                  targets: tuple[float, ...] = (), styles: list[dict] | None = None) -> None:
-    """Gap to the optimum [%] (log scale) against ``xlabel``, one line per (label, x, gap) with optional matplotlib
-    ``styles``; written atomically."""
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for i, (label, x, gaps) in enumerate(curves):
-        ax.plot(x, gaps, marker=marker, label=label, **(styles[i] if styles else {}))
-    for level in targets:
-        ax.axhline(level, color="k", lw=0.8, ls="--" if level >= 5 else ":")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("gap of the deterministic nominal run to the optimum [%]")
+def _plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, points in curves.items():
+        xs = [p["cpu_min"] for p in points if math.isfinite(p["kept_gap"])]
+        ys = [p["kept_gap"] for p in points if math.isfinite(p["kept_gap"])]
+        ax.plot(xs, ys, label=name, lw=1.2)
+    ax.axhline(2.0, color="k", ls=":", lw=0.8)
+    ax.axvline(60.0, color="k", ls=":", lw=0.8)
     ax.set_yscale("log")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set_xlabel("CPU minutes (SAC, then ES)")
+    ax.set_ylabel("kept driver's gap to the optimum [%]")
     ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    tmp.replace(path)
-
-
-def read_finetune(run: Path) -> dict | None:
-    if not (run / "es.csv").exists() or not (run / "finetune.json").exists():
-        return None
-    settings = json.loads((run / "finetune.json").read_text())
-    rows = [r for r in csv.DictReader((run / "es.csv").open()) if r["iteration"]]
-    if not rows:
-        return None
-    iterations = [int(r["iteration"]) for r in rows]
-    gaps = [float(r["gap_percent"]) if r["finish_rate"] and float(r["finish_rate"]) >= 1.0 else math.nan
-            for r in rows]
-    finite = [(g, i) for g, i in zip(gaps, iterations) if math.isfinite(g)]
-    return {"run": run.name, "settings": settings, "iterations": iterations, "gaps": gaps,
-            "wall_s": wall_seconds(rows) or 0.0, "start_gap": float(rows[0]["gap_percent"]),
-            "best": min(finite) if finite else None}
-
-
-def finetune_report(runs_dir: Path, out: Path) -> str:
-    runs = [r for r in (read_finetune(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()) if r]
-    lines = ["# Fine-tuning runs (evolution strategies, `agents.finetune`)", "",
-             "Generated by `python -m eval.training_report` from each run's es.csv (the mean weights evaluated on "
-             "the nominal start and 20 seeded randomised starts every eval_every iterations; gaps only where all "
-             "21 finished).", "",
-             "| run | cell | from | population x starts | sigma | step | model spread | iterations | wall [min] | "
-             "start gap [%] | best gap [%] | at iteration |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in runs:
-        s = r["settings"]
-        best = r["best"]
-        source = repo_relative(Path(s["source"]))
-        lines.append(f"| {r['run']} | {s['tyre']}-{s['layout']} | {source} | {s['population']} x {s['starts']} | "
-                     f"{s['sigma']:g} | {s['lr']:g} | {s.get('model_spread', 0.0):g} | {r['iterations'][-1]} | "
-                     f"{r['wall_s'] / 60:.1f} | "
-                     f"{r['start_gap']:+.1f} | " + (f"{best[0]:+.2f} | {best[1]} |" if best else "- | - |"))
-    text = "\n".join(lines) + "\n"
-    out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "finetune.md", text)
-    colours = {1: "tab:blue", 2: "tab:green", 3: "tab:orange", 4: "tab:red"}  # by surface
-    dashes = {"awd": "-", "fwd": "--", "rwd": ":"}  # by layout
-    curves_figure([(f"{r['settings']['tyre']}-{r['settings']['layout']}", r["iterations"], r["gaps"]) for r in runs],
-                  "ES iteration", out / "finetune_curves.png", targets=(5.0, 2.0),
-                  styles=[{"color": colours.get(r["settings"]["tyre"], "k"),
-                           "linestyle": dashes.get(r["settings"]["layout"], "-")} for r in runs])
-    return text
+    write_atomic(path, buffer.getvalue())
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=Path, default=ROOT / "runs")
-    parser.add_argument("--out", type=Path, default=ROOT / "results")
+    parser = argparse.ArgumentParser(prog="python -m eval.training_report", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=Path, default=Path("runs"), help="folder of the run folders (default runs/)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     args = parser.parse_args(argv)
     print(report(args.runs, args.out))
-    print(finetune_report(args.runs, args.out))
     return 0
 
 

@@ -234,7 +234,7 @@ def test_es_gradient_and_adam_descend_a_quadratic():
 def test_robust_iterations_mix_the_nominal_start_with_envelope_models():
     from agents.finetune import TRAINING_ENVELOPE, ESConfig, iteration_starts, training_models
 
-    config = ESConfig(starts=6, nominal_starts=1, model_pool=16, models_per_iteration=2)
+    config = ESConfig(starts=6, nominal_starts=1, model_pool=16, models_per_iteration=2, plain_iterations=0)
     for iteration in range(20):
         starts = iteration_starts(np.random.default_rng([0, iteration]), config)
         models = [m for m, _ in starts]
@@ -242,6 +242,9 @@ def test_robust_iterations_mix_the_nominal_start_with_envelope_models():
         assert len(set(models[1:])) == 2  # two pool models per iteration, alternating over the other starts
     plain = iteration_starts(np.random.default_rng(0), ESConfig(robust=False))
     assert [m for m, _ in plain] == [-2] * 6
+    phased = ESConfig(plain_iterations=10)  # plain RANDOM_START starts first, then the envelope
+    assert [m for m, _ in iteration_starts(np.random.default_rng(0), phased, 9)] == [-2] * 6
+    assert iteration_starts(np.random.default_rng(0), phased, 10)[0][0] == -1
     pool = training_models(TRAINING_ENVELOPE, 64, seed=0)
     assert len({p.name for p in pool}) == 64
     for p in pool:  # inside the training box: mass / inertia +-12 %, D +-6 %

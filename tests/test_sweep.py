@@ -1,0 +1,72 @@
+"""eval.sweep: a tiny cells x seeds sweep through a local Ray, resumability, and the seed-table statistics."""
+
+import json
+import math
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ("--timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 --eval-starts 1 "
+        "--es-iterations 1 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 --es-starts 2")
+
+
+def sweep(tmp_path, *extra):
+    return subprocess.run([sys.executable, "-m", "eval.sweep", "--cells", "2-fwd", "--seeds", "0,1",
+                           "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "results"),
+                           "--train-args", TINY, *extra], cwd=ROOT, capture_output=True, text=True, timeout=900)
+
+
+def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
+    pytest.importorskip("ray")
+    pytest.importorskip("rliable")
+    done = sweep(tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2 runs on Ray" in done.stdout
+    rows = json.loads((tmp_path / "results" / "seeds.json").read_text())
+    assert [(r["tyre"], r["layout"], r["seed"]) for r in rows] == [(2, "fwd", 0), (2, "fwd", 1)]
+    for r in rows:
+        assert set(r) >= {"tyre", "layout", "seed", "gap_pct", "finished", "cpu_seconds", "robust_finish_rate"}
+        assert r["cpu_seconds"] > 0 and 0.0 <= r["robust_finish_rate"] <= 1.0
+        meta = json.loads((Path(r["run"]) / "driver" / "meta.json").read_text())
+        expected = "python train.py --tyre 2 --layout fwd" + (f" --seed {r['seed']}" if r["seed"] else "")
+        assert meta["command"] == expected and meta["seed"] == r["seed"]
+    assert (tmp_path / "runs" / "tyre2_fwd").is_dir() and (tmp_path / "runs" / "tyre2_fwd_seed1").is_dir()
+    # two seeds are two different runs
+    a, b = (np.load(Path(r["run"]) / "es" / "es_state.npz")["theta"] for r in rows)
+    assert not np.array_equal(a, b)
+    stamp = (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns
+    again = sweep(tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns == stamp  # not redone
+    assert json.loads((tmp_path / "results" / "seeds.json").read_text()) == rows
+    assert "| 2-fwd | 0, 1 |" in (tmp_path / "results" / "seeds.md").read_text()
+
+
+def test_seed_parsing():
+    assert parse_seeds("0,1,2") == [0, 1, 2] and parse_seeds("3-5,0") == [0, 3, 4, 5]
+    with pytest.raises(ValueError, match="bad --seeds item"):
+        parse_seeds("a")
+    with pytest.raises(ValueError, match="bad --seeds item"):
+        parse_seeds("5-2")
+    assert shlex.split(TINY)[0] == "--timesteps"
+
+
+def test_bootstrap_and_iqm_against_closed_forms():
+    assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)  # no spread, no interval
+    lo, hi = bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert 1.0 <= lo <= 3.0 <= hi <= 5.0
+    # IQM = mean of the middle half: of 1..8 over two cells x four seeds, the values 3, 4, 5, 6 -> 4.5
+    rows = [{"tyre": 1 + k % 2, "layout": "awd", "seed": k // 2, "gap_pct": float(v), "finished": True,
+             "robust_finish_rate": 1.0, "cpu_seconds": 60.0, "wall_seconds": 60.0, "run": "r"}
+            for k, v in enumerate(range(1, 9))]
+    point, low, high = iqm_with_ci(rows, reps=200)
+    assert point == pytest.approx(4.5) and low <= point <= high
+    dnf = [{**rows[0], "gap_pct": math.nan, "finished": False}]  # a cell whose only run did not finish
+    assert "| 1-awd | 0 | DNF |" in to_markdown(dnf)
