@@ -49,7 +49,8 @@ from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS
 from uturn_env.robustness import ROBUSTNESS_CASES, Case, robustness_set
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULTS = ROOT / "results"
+# results/ of the checkout when run from one; installed (no pyproject.toml beside the package), ./results
+RESULTS = ROOT / "results" if (ROOT / "pyproject.toml").is_file() else Path("results")
 RANDOM_STARTS = tuple(range(20))  # seeds of the randomised starts, the same for every driver
 
 

@@ -1,0 +1,54 @@
+"""The built wheel carries the three packages, the shipped optima and drivers, and the configuration files."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def wheel_names(tmp_path_factory) -> set[str]:
+    pytest.importorskip("setuptools", reason="building the wheel needs setuptools")
+    # built from a copy of the sources, so that no build/ folder left in the checkout can add stale files
+    source, out = tmp_path_factory.mktemp("source"), tmp_path_factory.mktemp("wheel")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, source / name)
+    for name in ("uturn_env", "agents", "eval"):
+        shutil.copytree(ROOT / name, source / name, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
+    done = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                           "-w", str(out), str(source)], capture_output=True, text=True, timeout=300)
+    if done.returncode != 0 and "No module named pip" in done.stderr:
+        pytest.skip("pip is not available to build the wheel")
+    assert done.returncode == 0, done.stderr[-3000:]
+    (wheel,) = out.glob("uturn_gym-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        return set(archive.namelist())
+
+
+def shipped(folder: str, patterns: tuple[str, ...]) -> list[str]:
+    return sorted(p.relative_to(ROOT).as_posix() for pattern in patterns for p in (ROOT / folder).glob(pattern)
+                  if "__pycache__" not in p.parts)
+
+
+def test_wheel_carries_packages_data_and_drivers(wheel_names):
+    expected = (shipped("uturn_env", ("**/*.py", "data/optima/*.npz"))
+                + shipped("agents", ("**/*.py", "sac.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.json",
+                                     "models/**/*.csv"))
+                + shipped("eval", ("*.py", "*.md")))
+    assert len([name for name in expected if name.endswith("policy.pt")]) >= 24  # 12 cells x (sac, sac-es)
+    missing = [name for name in expected if name not in wheel_names]
+    assert not missing, missing
+    assert not [name for name in wheel_names if name.startswith(("tests/", "runs/", "results/"))]
+
+
+def test_leaderboard_writes_into_the_checkouts_results_from_a_checkout():
+    from eval.leaderboard import RESULTS
+
+    assert RESULTS == ROOT / "results"
