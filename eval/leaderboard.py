@@ -269,7 +269,9 @@ SUMMARY_DRIVERS = ("sac-es", "sac", "reference", "ocp")
 def summary_markdown(results: Sequence[CellResult]) -> list[str]:
     """One line per cell: optimum, paper, and time / gap / random-start finish rate of the shipped ES-fine-tuned and
     SAC drivers, the reference driver and the open-loop OCP replay (the rows of the same names below)."""
-    lines = ["## Summary", "", "Nominal time [s] (gap to the optimum [%]; finished randomised starts) per cell.", "",
+    lines = ["## Summary", "",
+             "Nominal time [s] (gap to the optimum [%]; finished randomised starts; finished runs of the "
+             "robustness set) per cell.", "",
              "| cell | optimum [s] | paper [s] | " + " | ".join(SUMMARY_DRIVERS) + " |",
              "|---|---:|---:|" + "---:|" * len(SUMMARY_DRIVERS)]
     for cell in results:
@@ -279,12 +281,11 @@ def summary_markdown(results: Sequence[CellResult]) -> list[str]:
             r = by_name.get(name)
             if r is None:
                 entries.append("-")
-            elif not math.isfinite(r.time_s):
-                entries.append(f"DNF ({r.termination}); {round(r.random_finish_rate * len(RANDOM_STARTS))}/"
-                               f"{len(RANDOM_STARTS)}")
             else:
-                entries.append(f"{r.time_s:.3f} ({_fmt(r.gap_ocp_pct, 1, True)}; "
-                               f"{round(r.random_finish_rate * len(RANDOM_STARTS))}/{len(RANDOM_STARTS)})")
+                rates = (f"{round(r.random_finish_rate * len(RANDOM_STARTS))}/{len(RANDOM_STARTS)}; "
+                         f"{round(r.robust_finish_rate * ROBUSTNESS_CASES)}/{ROBUSTNESS_CASES}")
+                entries.append(f"DNF ({r.termination}); {rates}" if not math.isfinite(r.time_s)
+                               else f"{r.time_s:.3f} ({_fmt(r.gap_ocp_pct, 1, True)}; {rates})")
         optimum = f"{cell.optimum.manoeuvre_time:.3f}" if cell.optimum is not None else "-"
         lines.append(f"| {cell.tyre}-{cell.layout} | {optimum} | {TABLE4[(cell.tyre, cell.layout)][0]:.3f} | "
                      + " | ".join(entries) + " |")

@@ -1,0 +1,113 @@
+"""The README's tables come from the results files: ``python -m eval.readme`` rewrites every generated block.
+
+A block is the text between ``<!-- generated:NAME -->`` and ``<!-- /generated:NAME -->`` in README.md; NAME is one
+of :data:`BLOCKS`, each a function of the results files (``results/``). ``python -m eval.readme --check`` exits with
+status 1 (and says which block) when the README and the results disagree; the test suite runs that check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from agents.config import write_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+RESULTS = ROOT / "results"
+
+
+def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
+    """From the first table of ``path`` (after the line ``heading`` if given): ``tables`` tables and the text
+    between and after them, up to the next table or heading; a placeholder when the file is missing."""
+    if not path.exists():
+        return f"(no results yet: `results/{path.name}` is made by the command above)"
+    lines = path.read_text().splitlines()
+    if heading is not None:
+        lines = lines[lines.index(heading) + 1:]
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    out: list[str] = []
+    count, previous = 0, False
+    for line in lines[start:]:
+        if line.startswith("#"):
+            break
+        row = line.startswith("|")
+        if row and not previous:
+            count += 1
+            if count > tables:
+                break
+        out.append(line)
+        previous = row
+    return "\n".join(out).strip()
+
+
+def leaderboard(results: Path = RESULTS) -> str:
+    return _section(results / "leaderboard.md", "## Summary")
+
+
+def seeds(results: Path = RESULTS) -> str:
+    return _section(results / "seeds.md")
+
+
+def training(results: Path = RESULTS) -> str:
+    return _section(results / "training.md")
+
+
+BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training}
+
+
+def _pattern(name: str) -> re.Pattern[str]:
+    return re.compile(rf"(<!-- generated:{name} -->\n)(.*?)(<!-- /generated:{name} -->)", re.S)
+
+
+def render(text: str, results: Path = RESULTS) -> str:
+    """``text`` (the README) with every generated block rewritten from ``results``."""
+    for name, make in BLOCKS.items():
+        pattern = _pattern(name)
+        if not pattern.search(text):
+            raise ValueError(f"README has no generated block {name!r} (<!-- generated:{name} --> ... "
+                             f"<!-- /generated:{name} -->)")
+        body = make(results) + "\n"
+
+        def replace(match: re.Match[str], body: str = body) -> str:
+            return match.group(1) + body + match.group(3)
+
+        text = pattern.sub(replace, text)
+    return text
+
+
+def stale_blocks(text: str, results: Path = RESULTS) -> list[str]:
+    """Names of the blocks whose README text differs from what the results give."""
+    fresh = render(text, results)
+
+    def body(source: str, name: str) -> str:
+        match = _pattern(name).search(source)
+        return match.group(2) if match else ""
+
+    return [name for name in BLOCKS if body(text, name) != body(fresh, name)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m eval.readme", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--check", action="store_true", help="only check; exit 1 when a block is out of date")
+    args = parser.parse_args(argv)
+    text = README.read_text()
+    if args.check:
+        stale = stale_blocks(text)
+        if stale:
+            print(f"README blocks out of date with results/: {', '.join(stale)}; run python -m eval.readme",
+                  file=sys.stderr)
+            return 1
+        print("README blocks match results/")
+        return 0
+    write_atomic(README, render(text))
+    print(f"rewrote {', '.join(BLOCKS)} in {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
