@@ -35,7 +35,7 @@ from uturn_env import RANDOM_START
 from uturn_env.dynamics import SS
 from uturn_env.episode import FINISHED
 from uturn_env.params import Perturbation
-from uturn_env.robustness import Case, Envelope
+from uturn_env.robustness import ENVELOPE, Case, Envelope
 from uturn_env.vector import UTurnVectorEnv
 
 from .config import TrainConfig, cpu_time, repo_relative, write_atomic
@@ -174,7 +174,8 @@ class ESConfig:
     start on the cell's own model, each other one a start from the envelope's box on a model drawn from a pool of
     ``model_pool`` models sampled inside the envelope (fixed per run seed; ``models_per_iteration`` of them per
     iteration, as few batched rollouts are cheaper than many), with sensor noise. The evaluations
-    that pick the kept actor then use ``eval_starts`` validation cases drawn the same way (other seeds). The first
+    that pick the kept actor then use ``eval_starts`` validation cases drawn from the test envelope (other seeds
+    than the leaderboard's). The first
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
     faster progress from a slow actor); the robust starts come after."""
 
@@ -225,9 +226,10 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
     return [envelope.sample_model(np.random.default_rng([seed, 23, j])) for j in range(count)]
 
 
-def validation_cases(envelope: Envelope, count: int) -> list[Case]:
-    """The cases that pick the kept actor of a robust run: models, wide starts and sensor noise from ``envelope``,
-    seeds 1000 + k (the leaderboard's test set uses others)."""
+def validation_cases(count: int, envelope: Envelope = ENVELOPE) -> list[Case]:
+    """The cases that pick the kept actor of a robust run: models, wide starts and sensor noise drawn from the
+    *test* envelope (``uturn_env.robustness.ENVELOPE``, what the drivers are scored on) with seeds 1000 + k; the
+    leaderboard's robustness set uses other seeds, the training draws from the wider training envelope."""
     return [Case("validation", envelope.sample_model(np.random.default_rng([1000 + k, 29])), 1000 + k,
                  envelope.start_options(), envelope.obs_noise) for k in range(count)]
 
@@ -334,7 +336,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     envelope = es.training_envelope()
     env_kwargs = config_sac.env_kwargs()
     pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
-    cases = validation_cases(envelope, es.eval_starts) if es.robust else None
+    cases = validation_cases(es.eval_starts) if es.robust else None
     vecs: dict[tuple[int, int], UTurnVectorEnv] = {}
 
     def vec_for(model: int, starts: int) -> UTurnVectorEnv:
