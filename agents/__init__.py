@@ -48,9 +48,12 @@ class SACDriver:
         self.policy = model.policy
         self.folder = folder
 
+        from .training import PolicyDriver
+
+        self._drive = PolicyDriver(self.policy)
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action, _ = self.policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
-        return action
+        return self._drive(obs)
 
 
 #: Shipped driver families, all but the last pure RL (no optimal-control data in training):
@@ -64,6 +67,7 @@ DEFAULT_VARIANT = "sac-es"
 
 def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: Path | None = None) -> Path:
     """Where the shipped ``variant`` driver of a cell lives (under ``root``, default the package's models/)."""
+    from uturn_env.paper import cell_name
     from uturn_env.params import get_layout, get_tyre
 
     get_tyre(tyre)
@@ -71,7 +75,7 @@ def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: P
         raise ValueError(f"unknown driver variant {variant!r}: allowed are {', '.join(VARIANTS)}")
     root = MODELS if root is None else Path(root)
     base = root if variant == "sac" else root / variant
-    return base / f"tyre{int(tyre)}_{get_layout(layout).name}"
+    return base / cell_name(tyre, get_layout(layout).name)
 
 
 def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> SACDriver:

@@ -36,7 +36,9 @@ STATE = "pipeline.json"
 
 def run_name(tyre: int, layout: str, seed: int = 0) -> str:
     """The default run folder name of a cell (and seed)."""
-    return f"tyre{tyre}_{layout}" + (f"_seed{seed}" if seed else "")
+    from uturn_env.paper import cell_name
+
+    return cell_name(tyre, layout) + (f"_seed{seed}" if seed else "")
 
 
 def command_line(tyre: int, layout: str, seed: int = 0) -> str:

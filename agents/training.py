@@ -39,14 +39,14 @@ def optimum_time(tyre: int, layout: str) -> float | None:
 
 
 class PolicyDriver:
-    """A deterministic SB3 policy as a driver ``obs -> action``."""
+    """A deterministic SB3 policy (or model: anything with ``predict``) as a driver ``obs -> action``, float32."""
 
     def __init__(self, policy: Any) -> None:
         self.policy = policy
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action, _ = self.policy.predict(obs, deterministic=True)
-        return action
+        action, _ = self.policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+        return np.asarray(action, dtype=np.float32)
 
 
 def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case] | None = None) -> dict[str, Any]:

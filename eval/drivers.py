@@ -166,14 +166,16 @@ def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -
 
 # ------------------------------------------------------------------------------------------------------- SB3 models
 class SB3Driver:
-    """A stable-baselines3 model as a deterministic driver."""
+    """A stable-baselines3 model as a deterministic driver (:class:`agents.training.PolicyDriver` on it)."""
 
     def __init__(self, model: Any) -> None:
+        from agents.training import PolicyDriver
+
         self.model = model
+        self._drive = PolicyDriver(model)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action, _ = self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
-        return np.asarray(action, dtype=np.float32)
+        return self._drive(obs)
 
 
 def _stored_algo(path: Path) -> str | None:

@@ -45,7 +45,7 @@ from eval.drivers import RUNS, DriverSource, DriverSpecError, resolve_sources
 from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
-from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS
+from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS, cell_name
 from uturn_env.robustness import ROBUSTNESS_CASES, Case, robustness_set
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -391,7 +391,7 @@ def write_outputs(results: Sequence[CellResult], out: Path, figures: bool = True
     if figures:
         for cell in results:
             if cell.rows or cell.optimum is not None:
-                key = f"cell_tyre{cell.tyre}_{cell.layout}"
+                key = f"cell_{cell_name(cell.tyre, cell.layout)}"
                 paths[key] = plot_cell(cell, out / "leaderboard" / f"{key}.png")
     return paths
 

@@ -7,7 +7,7 @@
 from gymnasium.envs.registration import register, registry
 
 from .dynamics import STATE_NAMES, STATE_UNITS, derivatives, trim_state
-from .env import RANDOM_START, START_SPEED, UTurnEnv
+from .env import MAX_EPISODE_STEPS, RANDOM_START, START_SPEED, UTurnEnv
 from .params import (
     DRIVER_LIMITS,
     LAYOUTS,
@@ -27,7 +27,6 @@ from .vector import UTurnVectorEnv
 __version__ = "0.1.0"
 
 ENV_ID = "UTurn-v0"
-MAX_EPISODE_STEPS = 400  # 20 s at the default control period of 0.05 s
 
 if ENV_ID not in registry:
     register(

@@ -62,6 +62,13 @@ def driven_spin(torque: Any, omega_rear: Any, omega_front: Any, model: Model, op
     return kt * omega_rear + (1.0 - kt) * omega_front
 
 
+def engine_torque_cap(spin: Any, model: Model, ops: Any) -> Any:
+    """Eq. 33 solved for gamma_t: the largest propulsive torque [m] at the torque-weighted axle spin ``spin``
+    [rad/s], Pmax / (M g spin), with the spin floored at ``guards.min_axle_speed``."""
+    vehicle = model.vehicle
+    return vehicle.max_power / (vehicle.mass * vehicle.g * ops.fmax(spin, model.guards.min_axle_speed))
+
+
 def power_limited_torque(torque: Any, omega_rear: Any, omega_front: Any, model: Model, ops: Any = None) -> Any:
     """The propulsive torque the engine can deliver: min(gamma_t, Pmax / (M g (kt omegaR + (1 - kt) omegaF))).
 
@@ -69,9 +76,7 @@ def power_limited_torque(torque: Any, omega_rear: Any, omega_front: Any, model: 
     constraint instead, so there this function is the identity on feasible points.
     """
     ops = ops or ops_for(torque, omega_rear, omega_front)
-    vehicle = model.vehicle
-    spin = ops.fmax(driven_spin(torque, omega_rear, omega_front, model, ops), model.guards.min_axle_speed)
-    cap = vehicle.max_power / (vehicle.mass * vehicle.g * spin)
+    cap = engine_torque_cap(driven_spin(torque, omega_rear, omega_front, model, ops), model, ops)
     return ops.if_else(torque > 0, ops.fmin(torque, cap), torque)
 
 

@@ -18,6 +18,7 @@ from .simulate import N_SIM, STEER, TORQUE, Integrator
 
 START_SPEED = 55.0 / 3.6  # [m/s] Table 3
 #: The randomised starts used for robustness work and the leaderboard: uniform +- these around Table 3.
+MAX_EPISODE_STEPS = 400  # truncation of the registered id: 20 s at the default control period of 0.05 s
 RANDOM_START = {"speed_noise": 1.0, "offset_noise": 0.5, "heading_noise": 0.05}
 _RESET_KEYS = {"speed", "offset", "heading", "distance", "speed_noise", "offset_noise", "heading_noise",
                "distance_noise"}

@@ -12,7 +12,25 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from .dynamics import ALPHA, BETA, F_F, F_R, N_F, N_R, OMEGA, OMEGA_F, OMEGA_R, S_F, S_R, SN, SS, STEER, TORQUE, V
+from .dynamics import (
+    ALPHA,
+    BETA,
+    F_F,
+    F_R,
+    N_F,
+    N_R,
+    OMEGA,
+    OMEGA_F,
+    OMEGA_R,
+    S_F,
+    S_R,
+    SN,
+    SS,
+    STEER,
+    TORQUE,
+    V,
+    engine_torque_cap,
+)
 from .params import DriverLimits, Model
 from .road import Road
 
@@ -76,9 +94,8 @@ def axle_offsets(z: Sequence[Any], model: Model, ops: Any) -> tuple[Any, Any]:
 
 def power_cap(z: Sequence[Any], model: Model, ops: Any) -> Any:
     """Largest propulsive gamma_t [m] the engine can deliver at the current axle spins (eq. 33)."""
-    veh = model.vehicle
     spin = model.layout.drive_split * z[OMEGA_R] + (1.0 - model.layout.drive_split) * z[OMEGA_F]
-    return veh.max_power / (veh.mass * veh.g * ops.fmax(spin, model.guards.min_axle_speed))
+    return engine_torque_cap(spin, model, ops)
 
 
 def _slip(wheel_speed: Any, vx: Any, ops: Any) -> Any:

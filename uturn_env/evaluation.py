@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from .dynamics import BETA, SS
-from .env import UTurnEnv
+from .env import MAX_EPISODE_STEPS, UTurnEnv
 
 Driver = Callable[[np.ndarray], Any]
 
@@ -44,7 +44,7 @@ class Episode:
 
 
 def rollout(env: UTurnEnv | Any, driver: Driver, seed: int | None = 0, options: dict[str, Any] | None = None,
-            max_steps: int = 400) -> Episode:
+            max_steps: int = MAX_EPISODE_STEPS) -> Episode:
     """Drive one episode of ``env`` (a UTurnEnv, possibly wrapped) with ``driver``."""
     if hasattr(driver, "reset"):
         driver.reset()

@@ -14,6 +14,11 @@ LAYOUT_NAMES = ("awd", "fwd", "rwd")  # the paper's column order
 CELLS = tuple((t, lay) for t in TYRE_NUMBERS for lay in LAYOUT_NAMES)
 
 
+def cell_name(tyre: int, layout: str) -> str:
+    """The file and folder name of a cell (``tyre4_awd``): shipped optima, drivers, run folders, figures."""
+    return f"tyre{int(tyre)}_{layout.lower()}"
+
+
 def paper_time(tyre: int, layout: str) -> float:
     """Table 4 manoeuvre time [s] of a cell."""
     return TABLE4[(int(tyre), layout.lower())][0]

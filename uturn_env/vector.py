@@ -18,7 +18,7 @@ from gymnasium.vector.utils import batch_space
 from . import episode
 from .backend import NUMPY
 from .dynamics import ALPHA, BETA, N_SIM, N_STATES, OMEGA, SS, STEER, TORQUE, V
-from .env import UTurnEnv, start_state
+from .env import MAX_EPISODE_STEPS, UTurnEnv, start_state
 
 
 class UTurnVectorEnv(VectorEnv):
@@ -36,7 +36,7 @@ class UTurnVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, *, max_episode_steps: int = 400,
+    def __init__(self, num_envs: int = 1, *, max_episode_steps: int = MAX_EPISODE_STEPS,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
                  **env_kwargs: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
