@@ -58,15 +58,15 @@ class SACDriver:
 
 #: Shipped driver families, all but the last pure RL (no optimal-control data in training):
 #: "sac-es" (the default): the SAC actors fine-tuned by evolution strategies on the manoeuvre time
-#: (agents.finetune), in models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in models/;
+#: (agents.finetune), in agents/models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in agents/models/;
 #: "sac-demo": the OCP-assisted variant, started from demonstrations of the optimum (agents.demos), in
-#: models/sac-demo/.
+#: agents/models/sac-demo/.
 VARIANTS = ("sac-es", "sac", "sac-demo")
 DEFAULT_VARIANT = "sac-es"
 
 
 def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: Path | None = None) -> Path:
-    """Where the shipped ``variant`` driver of a cell lives (under ``root``, default the package's models/)."""
+    """Where the shipped ``variant`` driver of a cell lives (under ``root``, default the package's agents/models/)."""
     from uturn_env.paper import cell_name
     from uturn_env.params import get_layout, get_tyre
 
@@ -79,10 +79,10 @@ def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: P
 
 
 def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> SACDriver:
-    """The shipped driver of a cell: by default the fine-tuned one (``models/sac-es/tyre<T>_<layout>/``), with
-    ``variant="sac"`` the SAC actor before fine-tuning (``models/tyre<T>_<layout>/``), with ``variant="sac-demo"``
-    the OCP-assisted one (``models/sac-demo/tyre<T>_<layout>/``). Each folder's ``meta.json`` holds the exact
-    command that made it."""
+    """The shipped driver of a cell: by default the fine-tuned one (``agents/models/sac-es/tyre<T>_<layout>/``),
+    with ``variant="sac"`` the SAC actor before fine-tuning (``agents/models/tyre<T>_<layout>/``), with
+    ``variant="sac-demo"`` the OCP-assisted one (``agents/models/sac-demo/tyre<T>_<layout>/``). Each folder's
+    ``meta.json`` holds the exact command that made it."""
     folder = model_folder(tyre, layout, variant)
     if not folder.exists():
         raise FileNotFoundError(f"no shipped {variant} driver for tyre {tyre}, layout {layout!r} "

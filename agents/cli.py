@@ -4,8 +4,8 @@
     python train.py --tyre 4 --layout awd --resume        # continue after a kill, at whatever stage it reached
     python train.py --tyre 4 --layout awd --seed 3        # another seed -> runs/tyre4_awd_seed3
     python train.py --tyre 4 --layout awd --stage sac     # the SAC stage only
-    python train.py --tyre 4 --layout awd --stage es --from models/tyre4_awd   # ES on a given driver
-    python -m agents.export runs/tyre4_awd                # ship it into models/
+    python train.py --tyre 4 --layout awd --stage es --from agents/models/tyre4_awd   # ES on a given driver
+    python -m agents.export runs/tyre4_awd                # ship it into agents/models/
 
 ``train.py`` at the top of the repository calls :func:`main`. Stages and folders: see ``agents/pipeline.py``.
 Every field of the SAC configuration (``agents.config.TrainConfig``,

@@ -1,7 +1,7 @@
 """The OCP-assisted variant ("sac-demo"): SAC started from demonstrations of the cell's optimum.
 
 Not the default drivers (those are pure RL, ``demo_episodes = 0``): runs of this variant carry
-``variant = "sac-demo"`` in their config, ``agents.export`` ships them apart (``models/sac-demo/``, loaded with
+``variant = "sac-demo"`` in their config, ``agents.export`` ships them apart (``agents/models/sac-demo/``, loaded with
 ``agents.load(tyre, layout, variant="sac-demo")``, ``meta.json`` says ``uses_ocp_data``), and the leaderboard scores
 a run with ``--drivers run:<name>``. It measures how far SAC gets when it is shown the optimal-control solution
 first. ``python train.py --tyre 1 --layout awd --demo-episodes 20 --learning-starts 0``.

@@ -3,9 +3,9 @@
 Copies what inference needs (policy.pt, config.json, result.json) and the provenance (meta.json with the command,
 CPU and wall seconds per stage, env steps, episodes, git commit, thread settings; the learning curve) of
 
-* the final driver (``<run>/driver``, the ES stage's kept actor) to ``models/sac-es/tyre<T>_<layout>/``: the
+* the final driver (``<run>/driver``, the ES stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
   default driver of ``agents.load``;
-* the SAC stage's kept actor (``<run>/sac/best``) of the same run to ``models/tyre<T>_<layout>/`` (variant
+* the SAC stage's kept actor (``<run>/sac/best``) of the same run to ``agents/models/tyre<T>_<layout>/`` (variant
   ``sac``).
 
 Only runs made by the one command (``python train.py --tyre T --layout L [--seed S]``, all stages, from scratch)
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.export", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="finished pipeline run folders (runs/tyre<T>_<layout>)")
-    parser.add_argument("--models", type=Path, help="models folder to write into (default: the package's models/)")
+    parser.add_argument("--models", type=Path, help="models folder to write into (default: agents/models/)")
     args = parser.parse_args(argv)
     for run in args.runs:
         try:

@@ -1,7 +1,7 @@
 """Evolution-strategies fine-tuning of a trained SAC actor on the manoeuvre time: the ``sac-es`` drivers.
 
     python train.py --tyre 1 --layout awd                      # stage 2 of the pipeline (agents.pipeline)
-    python train.py --tyre 1 --layout awd --stage es --from models/tyre1_awd   # fine-tune a given driver
+    python train.py --tyre 1 --layout awd --stage es --from agents/models/tyre1_awd   # fine-tune a given driver
 
 Why: SAC's critics learn the value of the stochastic policy through a function approximator; the kept actors
 settle 10-15 % above the optimum and keep 1.4-2.3 m away from every road edge (the optimum uses the full width).

@@ -12,8 +12,8 @@ Built-in sources (``--drivers``):
 ``ocp``            the shipped OCP optimum (``uturn_env/data/optima/``) replayed open loop
                    (:class:`uturn_env.ocp.ReplayDriver`)
 ``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
-``sac``            the shipped SAC driver of the cell (``models/tyre{T}_{layout}/``, :func:`agents.load`)
-``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``models/sac-es/``,
+``sac``            the shipped SAC driver of the cell (``agents/models/tyre{T}_{layout}/``, :func:`agents.load`)
+``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``agents/models/sac-es/``,
                    :mod:`agents.finetune`; pure RL too)
 ``run:<name>``     a training run's best checkpoint ``runs/<name>/best/``, in the cell it was trained on
 ``runs``           all of ``runs/*/best``
