@@ -141,7 +141,7 @@ def _control_period(driver: Any) -> float:
     return 0.05
 
 
-def _run(env: UTurnEnv, driver: Any, seed: int, options: dict[str, Any] | None) -> Episode:
+def _run(env: Any, driver: Any, seed: int, options: dict[str, Any] | None) -> Episode:
     _seed_globals(seed)
     return rollout(env, driver, seed=seed, options=options)
 
@@ -381,8 +381,22 @@ def plot_cell(cell: CellResult, path: Path) -> Path:
     return path
 
 
+def kept_cells(out: Path, evaluated: Sequence[tuple[int, str]]) -> list[CellResult]:
+    """The cells of an existing ``<out>/leaderboard.json`` other than ``evaluated``, as results (rows only; their
+    figures stay as they are): what ``--update`` keeps."""
+    path = Path(out) / "leaderboard.json"
+    if not path.exists():
+        return []
+    rows = [Row(**{k: (math.nan if v is None else v) for k, v in r.items()})
+            for r in json.loads(path.read_text())["rows"]]
+    cells = sorted({(r.tyre, r.layout) for r in rows} - set(evaluated), key=CELLS.index)
+    return [CellResult(t, lay, load_optimum(t, lay), [r for r in rows if (r.tyre, r.layout) == (t, lay)], {})
+            for t, lay in cells]
+
+
 def write_outputs(results: Sequence[CellResult], out: Path, figures: bool = True) -> dict[str, Path]:
-    """Write leaderboard.md/.csv/.json (and the figures) under ``out``, each atomically; returns the paths."""
+    """Write leaderboard.md/.csv/.json (and the figures of the cells with runs) under ``out``, each atomically;
+    returns the paths."""
     out = Path(out)
     paths = {"md": out / "leaderboard.md", "csv": out / "leaderboard.csv", "json": out / "leaderboard.json"}
     write_atomic(paths["md"], to_markdown(results))
@@ -390,7 +404,7 @@ def write_outputs(results: Sequence[CellResult], out: Path, figures: bool = True
     write_atomic(paths["json"], to_json(results))
     if figures:
         for cell in results:
-            if cell.rows or cell.optimum is not None:
+            if cell.episodes or (not cell.rows and cell.optimum is not None):
                 key = f"cell_{cell_name(cell.tyre, cell.layout)}"
                 paths[key] = plot_cell(cell, out / "leaderboard" / f"{key}.png")
     return paths
@@ -413,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: results/)")
     parser.add_argument("--no-figures", action="store_true", help="skip the per-cell figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
+    parser.add_argument("--update", action="store_true", help="evaluate only --cells and keep the other cells of "
+                        "the existing <out>/leaderboard.json")
     return parser
 
 
@@ -437,6 +453,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = evaluate(cells, sources, log=None if args.quiet else sys.stderr)
     except DriverSpecError as err:  # a plug-in factory that returned something that is not a driver
         parser.error(str(err))
+    if args.update:
+        results = sorted([*results, *kept_cells(args.out, cells)], key=lambda c: CELLS.index((c.tyre, c.layout)))
     paths = write_outputs(results, args.out, figures=not args.no_figures)
     print(to_markdown(results))
     if not args.quiet:

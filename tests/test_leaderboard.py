@@ -229,3 +229,17 @@ def test_sb3_zip_plugin(tmp_path) -> None:
     assert action.shape == (2,) and np.all(np.abs(action) <= 1.0) and not math.isnan(float(action[0]))
     with pytest.raises(DriverSpecError, match="--algo"):
         plugin_source(str(tmp_path / "ppo_model.zip"), algo="DQN")
+
+
+def test_update_keeps_the_other_cells(tmp_path) -> None:
+    out = tmp_path / "board"
+    args = ["--drivers", "reference", "--out", str(out), "--no-figures", "--quiet"]
+    assert leaderboard.main(["--cells", "4-fwd", *args]) == 0
+    first = json.loads((out / "leaderboard.json").read_text())["rows"]
+    assert leaderboard.main(["--cells", "4-rwd", "--update", *args]) == 0
+    rows = json.loads((out / "leaderboard.json").read_text())["rows"]
+    assert [(r["tyre"], r["layout"]) for r in rows] == [(4, "fwd"), (4, "rwd")]
+    assert rows[0] == first[0]  # kept as it was
+    assert "## Tyre 4 (gravel), FWD" in (out / "leaderboard.md").read_text()
+    assert leaderboard.main(["--cells", "4-rwd", *args]) == 0  # without --update only the given cells
+    assert len(json.loads((out / "leaderboard.json").read_text())["rows"]) == 1
