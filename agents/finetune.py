@@ -179,7 +179,7 @@ class ESConfig:
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
     faster progress from a slow actor); the robust starts come after."""
 
-    iterations: int = 3000
+    iterations: int = 2500
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
