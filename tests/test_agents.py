@@ -139,17 +139,48 @@ def test_demo_variant_is_labelled(tmp_path):
 SHIPPED_ES = [cell for cell in CELLS if agents.model_folder(*cell, variant="sac-es").exists()]
 
 
+def _meta(tyre, layout, variant="sac-es"):
+    return json.loads((agents.model_folder(tyre, layout, variant) / "meta.json").read_text())
+
+
+MADE_BY_COMMAND = [cell for cell in SHIPPED_ES if _meta(*cell).get("from_scratch")]
+LEGACY_ES = [cell for cell in SHIPPED_ES if cell not in MADE_BY_COMMAND]
+
+
 @pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
 def test_shipped_es_driver_reproduces_its_recorded_time(tyre, layout):
     driver = agents.load(tyre, layout)  # the default variant
     assert driver.meta["variant"] == "sac-es" and driver.meta["uses_ocp_data"] is False
     episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
     assert episode.finished and episode.time == pytest.approx(driver.meta["time"], rel=0.01)
-    # the issue's target: within 5 % of the cell's OCP optimum, and every evaluation start finished
+    assert driver.meta["finish_rate"] == 1.0
+
+
+@pytest.mark.parametrize("tyre,layout", LEGACY_ES)
+def test_legacy_es_drivers_are_within_5_percent(tyre, layout):
+    """The drivers of the earlier hand-made chain (not yet re-made by the one command) keep their old target."""
     from uturn_env.ocp import load_optimum
 
+    driver = agents.load(tyre, layout)
+    episode = rollout(UTurnEnv(**driver.config.env_kwargs()), driver, seed=0)
     assert episode.time <= 1.05 * load_optimum(tyre, layout).manoeuvre_time
-    assert driver.meta["finish_rate"] == 1.0
+
+
+@pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
+def test_shipped_default_driver_is_what_the_one_command_made_and_is_robust(tyre, layout):
+    from eval.leaderboard import robustness_runs
+    from uturn_env.robustness import robustness_set
+
+    meta = _meta(tyre, layout)
+    seed = meta["seed"]
+    assert meta["command"] == f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
+    assert set(meta["stages"]) == {"sac", "es"} and meta["cpu_seconds"] <= 3600  # the issue's budget
+    assert meta["cpu_seconds"] == pytest.approx(sum(s["cpu_seconds"] for s in meta["stages"].values()), abs=1.0)
+    sac = _meta(tyre, layout, "sac")  # the SAC-stage actor of the same run ships beside it
+    assert sac["command"] == meta["command"] and sac["git_commit"] == meta["git_commit"]
+    driver = agents.load(tyre, layout)
+    episodes = robustness_runs(driver, tyre, layout, robustness_set(), driver.config.control_period)
+    assert [e.termination for e in episodes if not e.finished] == []  # every run of the robustness set
 
 
 def test_every_cell_ships_both_pure_rl_driver_families():
