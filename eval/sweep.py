@@ -170,8 +170,9 @@ def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float
 
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines = ["# Seeds: the training pipeline over seeds", "",
-             "Made by `python -m eval.sweep` (each run exactly `python train.py --tyre T --layout L --seed S`, "
-             "one CPU, as a Ray task). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
+             "Written by `python -m eval.sweep` from every finished pipeline run of the cells and seeds asked for "
+             "(each made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray task of the "
+             "sweep or run directly). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
              "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
              "the median (10 000 resamples).", "",
              "| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
