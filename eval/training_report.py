@@ -100,7 +100,7 @@ def report(runs_dir: Path, out: Path) -> str:
         last = points[-1]
         done = "driver" in state
         lines.append(f"| {run.name} | {state.get('command') or 'stages ' + ','.join(state.get('stages_requested', []))}"
-                     f" | {sac_min:.1f} | {es_min:.1f}{'' if done else ' (running)'} | "
+                     f" | {sac_min:.1f} | {es_min:.1f}{'' if done else ' (unfinished)'} | "
                      f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
                      + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
     text = "\n".join(lines) + "\n"
