@@ -11,6 +11,10 @@ Built-in sources (``--drivers``):
 =================  ======================================================================================
 ``ocp``            the shipped OCP optimum (``uturn_env/data/optima/``) replayed open loop
                    (:class:`uturn_env.ocp.ReplayDriver`)
+``env-optimum``    the shipped env optimum (``uturn_env/data/env_optima/``): env actions optimised through the env's
+                   own step, replayed open loop (:class:`uturn_env.ocp.ActionReplayDriver`)
+``ocp-tracker``    a time-varying LQR around the env optimum, scheduled on the distance along the road
+                   (:mod:`uturn_env.ocp.tracker`)
 ``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
 ``sac``            the shipped SAC driver of the cell (``agents/models/tyre{T}_{layout}/``, :func:`agents.load`)
 ``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``agents/models/sac-es/``,
@@ -51,7 +55,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / "runs"
-BUILTIN_NAMES = ("ocp", "reference", "sac", "sac-es", "runs")
+BUILTIN_NAMES = ("ocp", "env-optimum", "ocp-tracker", "reference", "sac", "sac-es", "runs")
 SB3_ALGOS = ("SAC", "TD3", "PPO", "DDPG", "A2C")
 
 Driver = Callable[[np.ndarray], Any]
@@ -90,6 +94,25 @@ def _ocp_driver(tyre: int, layout: str) -> Driver | None:
     except FileNotFoundError:
         return None
     return ReplayDriver(result) if result.success else None
+
+
+def _env_optimum_driver(tyre: int, layout: str) -> Driver | None:
+    from uturn_env.ocp import ActionReplayDriver, load_env_optimum
+
+    try:
+        result = load_env_optimum(tyre, layout)
+    except FileNotFoundError:
+        return None
+    return ActionReplayDriver(result.actions) if result.success else None
+
+
+def _tracker_driver(tyre: int, layout: str) -> Driver | None:
+    from uturn_env.ocp.tracker import make_tracker
+
+    try:
+        return make_tracker(tyre, layout)
+    except FileNotFoundError:
+        return None
 
 
 def _reference_driver(tyre: int, layout: str) -> Driver:
@@ -143,13 +166,17 @@ def discover_runs(runs_dir: Path = RUNS) -> list[DriverSource]:
 
 
 def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -> list[DriverSource]:
-    """The built-in sources by name (see the module docstring); None: all of them (ocp, reference, sac, sac-es,
-    runs)."""
+    """The built-in sources by name (see the module docstring); None: all of them (ocp, env-optimum, ocp-tracker,
+    reference, sac, sac-es, runs)."""
     names = list(BUILTIN_NAMES) if names is None else [n.strip() for n in names if n.strip()]
     sources: list[DriverSource] = []
     for name in names:
         if name == "ocp":
             sources.append(DriverSource("ocp", _ocp_driver, kind="ocp"))
+        elif name == "env-optimum":
+            sources.append(DriverSource("env-optimum", _env_optimum_driver, kind="ocp"))
+        elif name == "ocp-tracker":
+            sources.append(DriverSource("ocp-tracker", _tracker_driver, kind="ocp"))
         elif name == "reference":
             sources.append(DriverSource("reference", _reference_driver, kind="reference"))
         elif name in ("sac", "sac-es"):

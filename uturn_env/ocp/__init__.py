@@ -38,7 +38,9 @@ The shipped optimum of gravel / all-wheel drive, 1.6 % faster than the paper's 7
 
 Modules: :mod:`~uturn_env.ocp.result` (the result and its file format, the shipped optima),
 :mod:`~uturn_env.ocp.transcription` (the NLP and the cache of built solvers), :mod:`~uturn_env.ocp.solve`
-(initial guess, cold / warm solves, the 12-cell chain), :mod:`~uturn_env.ocp.replay` (the open-loop replay driver).
+(initial guess, cold / warm solves, the 12-cell chain), :mod:`~uturn_env.ocp.replay` (the open-loop replay drivers),
+:mod:`~uturn_env.ocp.env_optimum` (the env's own optimum: env actions optimised through the env's step,
+:func:`load_env_optimum`), :mod:`~uturn_env.ocp.tracker` (``ocp-tracker``, a TV-LQR around it).
 """
 
 from __future__ import annotations
@@ -46,7 +48,15 @@ from __future__ import annotations
 from ..env import START_SPEED
 from ..paper import TABLE4 as PAPER_TABLE4
 from ..params import DriverLimits
-from .replay import ReplayDriver
+from .env_optimum import (
+    ROAD_MARGIN,
+    EnvOptimum,
+    env_optimum_path,
+    load_env,
+    load_env_optimum,
+    solve_env,
+)
+from .replay import ActionReplayDriver, ReplayDriver
 from .result import (
     FILE_FORMAT,
     I_STEER,
@@ -90,6 +100,8 @@ __all__ = [
     "CACHE_SIZE", "CHAIN", "FILE_FORMAT", "I_STEER", "I_TIME", "I_TORQUE", "N_OCP", "OCP_NAMES", "PAPER_TABLE4",
     "PARAMETER_NAMES", "START_SPEED", "SUCCESS_STATUSES", "TRAJECTORY_NAMES", "TRANSCRIPTIONS", "VEHICLE_FIELDS",
     "VEHICLE_STATES", "WARM_DIRECT", "WARM_FROM",
+    "ROAD_MARGIN", "ActionReplayDriver", "EnvOptimum", "env_optimum_path", "load_env", "load_env_optimum",
+    "solve_env",
     "DriverLimits", "OCPResult", "ReplayDriver", "_symbolic_model", "cache_info", "clear_cache",
     "collocation_coefficients", "friction_guess", "layout_name", "load", "load_optimum", "make_mesh",
     "optimum_path", "parameter_values", "solve", "solve_all", "solve_cold", "solve_warm",

@@ -44,3 +44,26 @@ class ReplayDriver:
         action = [(float(target["steer"]) - steer) / (lim.max_steer_rate * dt),
                   (float(target["torque"]) - torque) / (lim.max_torque_rate * dt)]
         return np.clip(np.array(action, dtype=np.float32), -1.0, 1.0)
+
+
+@dataclass
+class ActionReplayDriver:
+    """Open-loop replay of a fixed action sequence (an :class:`~uturn_env.ocp.env_optimum.EnvOptimum`'s
+    ``actions``): the k-th call of an episode returns the k-th action, whatever the observation; after the last one,
+    zero rates. It counts its own steps; call ``reset()`` at the start of every episode."""
+
+    actions: np.ndarray  # (n, 2) in [-1, 1]
+    step_count: int = 0
+
+    def __post_init__(self) -> None:
+        self.actions = np.asarray(self.actions, dtype=np.float64)
+        if self.actions.ndim != 2 or self.actions.shape[1] != 2:
+            raise ValueError(f"actions must have shape (n, 2), got {self.actions.shape}")
+
+    def reset(self) -> None:
+        self.step_count = 0
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        k = self.step_count
+        self.step_count += 1
+        return self.actions[k].copy() if k < len(self.actions) else np.zeros(2)
