@@ -102,6 +102,14 @@ def row_of(run_dir: Path) -> dict[str, Any]:
             "wall_seconds": meta["wall_seconds"], "command": meta["command"], "run": str(run_dir)}
 
 
+def run_order(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path) -> list[tuple[int, str, int]]:
+    """The order the (cell, seed) tasks are submitted in: runs already started (a folder under ``runs``) first, so
+    that an interrupted sweep finishes what it began; then seed by seed, every cell's first seed before any cell's
+    second, so that a sweep stopped early still covers every cell."""
+    tasks = [(t, lay, s) for s in seeds for t, lay in cells]
+    return sorted(tasks, key=lambda task: not (Path(runs) / run_name(*task)).exists())
+
+
 def sweep(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path, address: str | None = None,
           train_args: Sequence[str] = (), log: Any = print) -> list[dict[str, Any]]:
     """Run every (cell, seed) as a Ray task (one CPU each); returns their rows as they are."""
@@ -110,7 +118,8 @@ def sweep(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path, ad
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}})
     task = ray.remote(num_cpus=1, max_retries=1)(run_one)
-    pending = {task.remote(t, lay, s, str(runs), list(train_args)): (t, lay, s) for t, lay in cells for s in seeds}
+    order = run_order(cells, seeds, runs)
+    pending = {task.remote(t, lay, s, str(runs), list(train_args)): (t, lay, s) for t, lay, s in order}
     log(f"{len(pending)} runs on Ray ({ray.cluster_resources().get('CPU', 0):g} CPUs)")
     rows = []
     while pending:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.pipeline import run_name
 from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,3 +71,11 @@ def test_bootstrap_and_iqm_against_closed_forms():
     assert point == pytest.approx(4.5) and low <= point <= high
     dnf = [{**rows[0], "gap_pct": math.nan, "finished": False}]  # a cell whose only run did not finish
     assert "| 1-awd | 0 | DNF |" in to_markdown(dnf)
+
+
+def test_run_order_started_runs_first_then_seed_by_seed(tmp_path):
+    from eval.sweep import run_order
+
+    (tmp_path / run_name(4, "awd", 0)).mkdir()
+    order = run_order([(1, "awd"), (2, "fwd"), (4, "awd")], [0, 1], tmp_path)
+    assert order == [(4, "awd", 0), (1, "awd", 0), (2, "fwd", 0), (1, "awd", 1), (2, "fwd", 1), (4, "awd", 1)]
