@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef,import-not-found]
 
 from uturn_env.env import RANDOM_START
+from uturn_env.files import write_atomic  # noqa: F401 - re-exported (its home is uturn_env.files)
 from uturn_env.params import get_layout, get_tyre
 
 HYPERPARAMS = Path(__file__).with_name("sac.toml")
@@ -144,18 +144,3 @@ def repo_relative(path: Path) -> Path:
         return Path(path).resolve().relative_to(HYPERPARAMS.parents[1])
     except ValueError:
         return Path(path)
-
-
-def write_atomic(path: Path, text: str | bytes) -> None:
-    """Write a file so that readers never see it half-written (temp file + rename in the same folder)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(text.encode() if isinstance(text, str) else text)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

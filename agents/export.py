@@ -21,8 +21,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from uturn_env.files import write_atomic
+
 from . import model_folder
-from .config import write_atomic
 from .pipeline import DRIVER, STATE
 
 

@@ -34,11 +34,12 @@ import numpy as np
 from uturn_env import RANDOM_START
 from uturn_env.dynamics import SS
 from uturn_env.episode import FINISHED
+from uturn_env.files import write_atomic
 from uturn_env.params import Perturbation
 from uturn_env.robustness import ENVELOPE, Case, Envelope
 from uturn_env.vector import UTurnVectorEnv
 
-from .config import TrainConfig, cpu_time, repo_relative, write_atomic
+from .config import TrainConfig, cpu_time, repo_relative
 
 UNFINISHED_COST = 30.0  # [s] cost of a run that ends before the finish line, minus 10 s * covered share of L
 CHECKPOINT = "es_state.npz"

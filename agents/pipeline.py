@@ -26,7 +26,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from .config import TrainConfig, write_atomic
+from uturn_env.files import write_atomic
+
+from .config import TrainConfig
 from .finetune import CHECKPOINT, ESConfig
 
 STAGES = ("sac", "es")

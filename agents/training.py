@@ -20,10 +20,11 @@ from stable_baselines3.common.vec_env import VecMonitor
 
 from uturn_env import RANDOM_START, UTurnEnv
 from uturn_env.evaluation import rollout
+from uturn_env.files import atomic_path, write_atomic
 from uturn_env.robustness import Case
 from uturn_env.vector import make_sb3_vec_env
 
-from .config import TrainConfig, cpu_time, load_config, write_atomic
+from .config import TrainConfig, cpu_time, load_config
 
 CHECKPOINTS = "checkpoints"
 
@@ -178,10 +179,10 @@ def write_driver(folder: Path, actor_state: dict[str, Any], config: TrainConfig,
 def save_checkpoint(model: Any, run_dir: Path, best_score: float, cpu_s: float = 0.0) -> None:
     folder = run_dir / CHECKPOINTS
     folder.mkdir(parents=True, exist_ok=True)
-    model.save(folder / "model.tmp.zip")
-    model.save_replay_buffer(folder / "replay_buffer.tmp.pkl")
-    (folder / "model.tmp.zip").replace(folder / "model.zip")
-    (folder / "replay_buffer.tmp.pkl").replace(folder / "replay_buffer.pkl")
+    # the model is renamed into place first, then the replay buffer (the inner block ends first)
+    with atomic_path(folder / "replay_buffer.pkl") as buffer_tmp, atomic_path(folder / "model.zip") as model_tmp:
+        model.save(model_tmp)
+        model.save_replay_buffer(buffer_tmp)
     write_atomic(folder / "state.json", json.dumps({"timesteps": model.num_timesteps, "best_score": best_score,
                                                                   "cpu_s": cpu_s}))
 

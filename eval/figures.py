@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from uturn_env import ocp  # noqa: E402
 from uturn_env.backend import NUMPY  # noqa: E402
 from uturn_env.dynamics import wheel_velocities  # noqa: E402
+from uturn_env.files import atomic_path  # noqa: E402
 from uturn_env.params import TYRES, make_model  # noqa: E402
 from uturn_env.road import U_TURN  # noqa: E402
 from uturn_env.tyre import practical_slips  # noqa: E402
@@ -72,9 +73,9 @@ def figure(tyre: int, out: Path) -> Path:
         ax.grid(alpha=0.3)
     axes["V [km/h]"].legend(fontsize=8)
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
     path = out / f"ocp_tyre{tyre}.png"
-    fig.savefig(path, dpi=90)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
     return path
 

@@ -40,11 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.config import write_atomic
 from eval.drivers import RUNS, DriverSource, DriverSpecError, resolve_sources
 from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
+from uturn_env.files import write_atomic
 from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS, cell_name
 from uturn_env.robustness import ROBUSTNESS_CASES, Case, robustness_set
 

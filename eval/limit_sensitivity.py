@@ -18,6 +18,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from uturn_env import ocp  # noqa: E402
+from uturn_env.files import write_atomic  # noqa: E402
 from uturn_env.params import DRIVER_LIMITS  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,8 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     conclusion = Path(__file__).with_name("limit_sensitivity_conclusion.md")
     if conclusion.is_file():
         lines += ["", conclusion.read_text().rstrip()]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
+    write_atomic(args.out, "\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from agents.config import write_atomic
+from uturn_env.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"

@@ -17,6 +17,7 @@ import numpy as np
 from uturn_env import ocp
 from uturn_env.dynamics import BETA, SN, SS, STATE_NAMES, V
 from uturn_env.env import UTurnEnv
+from uturn_env.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 WINDOWS = (1.0, 2.0, 3.0)  # [s]
@@ -74,8 +75,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"{result.manoeuvre_time:.3f} | {diff:+.3f} |")
         print(line, flush=True)
         lines.append(line)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
+    write_atomic(args.out, "\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
 

@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.config import write_atomic
 from agents.pipeline import DRIVER, STATE, run_name
 from eval.leaderboard import RESULTS, parse_cells
+from uturn_env.files import write_atomic
 
 RUNS = Path("runs")
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",

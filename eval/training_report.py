@@ -20,8 +20,8 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agents.config import write_atomic
 from agents.pipeline import STATE
+from uturn_env.files import write_atomic
 
 MARKS = (10, 20, 30, 45, 60)  # [CPU-min]
 

@@ -27,6 +27,7 @@ import numpy as np
 from uturn_env import TYRES, UTurnEnv
 from uturn_env.dynamics import N_SIM, N_STATES, SN, SS, STEER, TORQUE
 from uturn_env.evaluation import Episode, rollout
+from uturn_env.files import atomic_path
 from uturn_env.ocp import OCPResult, load_optimum
 from uturn_env.render import GhostRenderer
 from uturn_env.road import Road
@@ -117,8 +118,15 @@ def _shrink(frame: np.ndarray, width: int | None) -> np.ndarray:
 def write_video(frames: Sequence[np.ndarray], out: Path, fps: float, colours: int = 256) -> Path:
     """Write ``frames`` to ``out`` (.gif: one shared palette of ``colours`` colours, looping; .mp4: H.264)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     suffix = out.suffix.lower()
+    if suffix not in (".gif", ".mp4", ".m4v", ".mov", ".mkv"):
+        raise SystemExit(f"--out {str(out)!r}: use .gif or .mp4")
+    with atomic_path(out) as tmp:
+        _encode(frames, tmp, suffix, fps, colours)
+    return out
+
+
+def _encode(frames: Sequence[np.ndarray], path: Path, suffix: str, fps: float, colours: int) -> None:
     if suffix == ".gif":
         from PIL import Image
 
@@ -133,20 +141,17 @@ def write_video(frames: Sequence[np.ndarray], out: Path, fps: float, colours: in
         palette = Image.fromarray(sample).quantize(colors=colours, method=Image.Quantize.MEDIANCUT)
         images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
         duration = int(round(1000.0 / fps))
-        images[0].save(out, save_all=True, append_images=images[1:], duration=duration, loop=0, optimize=False,
+        images[0].save(path, save_all=True, append_images=images[1:], duration=duration, loop=0, optimize=False,
                        disposal=1)
-    elif suffix in (".mp4", ".m4v", ".mov", ".mkv"):
+    else:
         try:
             import imageio.v3 as iio
 
-            iio.imwrite(out, np.stack(frames), extension=suffix, fps=fps, codec="libx264", macro_block_size=8,
+            iio.imwrite(path, np.stack(frames), extension=suffix, fps=fps, codec="libx264", macro_block_size=8,
                         plugin="FFMPEG")
         except (ImportError, ValueError, RuntimeError) as err:
             raise SystemExit(f'writing {suffix} needs imageio and imageio-ffmpeg (pip install "uturn-gym[video]"): '
                              f"{err}") from err
-    else:
-        raise SystemExit(f"--out {str(out)!r}: use .gif or .mp4")
-    return out
 
 
 def make_video(tyre: int, layout: str, driver: str = DEFAULT_DRIVER, out: Path | None = None, fps: float = 20.0,

@@ -98,7 +98,7 @@ def test_save_load_round_trip(coarse: ocp.OCPResult, tmp_path) -> None:
         np.testing.assert_array_equal(getattr(again, name), getattr(coarse, name))
     for name in ("tyre", "layout", "manoeuvre_time", "exit_speed", "status", "success", "iterations", "limits"):
         assert getattr(again, name) == getattr(coarse, name)
-    assert not list(tmp_path.glob("*.tmp"))  # the atomic write left no temporary file
+    assert [p.name for p in tmp_path.iterdir()] == ["cell.npz"]  # the atomic write left no temporary file
 
 
 def test_corrupt_or_foreign_file_is_a_clear_error(tmp_path) -> None:

@@ -29,6 +29,7 @@ import numpy as np
 from . import episode
 from .backend import NUMPY, CasadiOps
 from .dynamics import N_SIM, N_STATES, OMEGA_F, OMEGA_R, SS, STEER, TORQUE, derivatives, power_limited_torque
+from .files import atomic_path
 from .params import Model
 from .road import Road
 
@@ -227,7 +228,7 @@ def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
     if compiler is None:
         raise RuntimeError("no C compiler found (set CC)")
     target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp, atomic_path(target) as lib:  # never half-written
         gen = ca.CodeGenerator("uturn_model.c", {"with_header": False, "casadi_int": "long long int"})
         for fun in _symbolic_functions(model, road, dt, h):
             gen.add(fun)
@@ -235,7 +236,6 @@ def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
         source = Path(tmp) / "uturn_model.c"
         wrapper = _WRAPPER % {"nz": N_SIM, "nobs": N_OBS, "diverged": episode.DIVERGED}
         source.write_text(source.read_text() + wrapper)
-        lib = Path(tmp) / "lib.so"
         flags = os.environ.get("UTURN_ENV_CFLAGS", "-O2").split()
         cmd = [compiler, *flags, "-fPIC", "-shared", "-fopenmp", "-o", str(lib), str(source), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -244,7 +244,6 @@ def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
             proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"compiling the model failed: {proc.stderr[-2000:]}")
-        os.replace(lib, target)  # atomic: a half-written library is never seen
     return target
 
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time as _time
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -49,6 +48,7 @@ import numpy as np
 
 from ..dynamics import ALPHA, BETA, N_SIM, OMEGA, OMEGA_F, OMEGA_R, SS, STATE_NAMES, STEER, TORQUE, V
 from ..env import UTurnEnv
+from ..files import atomic_path
 from ..params import TYRES, Tyre
 from .result import SUCCESS_STATUSES, OCPResult, load_optimum
 
@@ -104,20 +104,9 @@ class EnvOptimum:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
         values = {name: np.asarray(getattr(self, name)) for name in _FIELDS}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, format=np.asarray(ENV_FILE_FORMAT), **values)  # type: ignore[arg-type]
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        with atomic_path(path) as tmp:
+            np.savez(tmp, format=np.asarray(ENV_FILE_FORMAT), **values)  # type: ignore[arg-type]
         return path
 
 

@@ -9,7 +9,6 @@ gamma_t on the solution points, and the rates on each mesh interval; it is writt
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..dynamics import N_STATES, SS, STATE_NAMES
+from ..files import atomic_path
 from ..params import TYRES, DriverLimits
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -95,23 +95,12 @@ class OCPResult:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {name: getattr(self, name) for name in _ARRAY_FIELDS}
         scalars = {name: np.asarray(getattr(self, name)) for name in _SCALAR_FIELDS}
         limits = np.array([getattr(self.limits, k) for k in _LIMIT_FIELDS])
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, format=np.asarray(FILE_FORMAT), state_names=np.asarray(STATE_NAMES),
-                         limits=limits, **arrays, **scalars)  # type: ignore[arg-type]
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the file the usual permissions
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        with atomic_path(path) as tmp:
+            np.savez(tmp, format=np.asarray(FILE_FORMAT), state_names=np.asarray(STATE_NAMES),
+                     limits=limits, **arrays, **scalars)  # type: ignore[arg-type]
         return path
 
 
