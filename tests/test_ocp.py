@@ -76,6 +76,22 @@ def test_one_build_serves_every_cell(coarse: ocp.OCPResult) -> None:
     assert other.manoeuvre_time == pytest.approx(ocp.PAPER_TABLE4[(4, "rwd")][0], rel=0.03)
 
 
+def test_results_table4_is_the_shipped_optima_table(tmp_path) -> None:
+    """results/table4.md is what ``--table-only`` writes from the shipped optima: the mesh it names (the
+    intervals as solved, 61 for ``--mesh 60``), the statuses, times and iterations are the files'."""
+    from pathlib import Path
+
+    from eval import solve_ocp
+
+    shipped = Path(solve_ocp.ROOT) / "results" / "table4.md"
+    copy = tmp_path / "table4.md"
+    copy.write_text(shipped.read_text())
+    solve_ocp.main(["--table-only", "--table", str(copy)])
+    assert copy.read_text() == shipped.read_text()
+    (intervals,) = {len(ocp.load_optimum(*cell).mesh) - 1 for cell in ocp.CHAIN}
+    assert f"degree 3, mesh {intervals} intervals)" in shipped.read_text()
+
+
 def test_shipped_optima_reproduce_table4() -> None:
     for tyre in (1, 2, 3, 4):
         times = []
