@@ -1,4 +1,4 @@
-"""The SAC "optimal drivers": configuration (``sac.toml``), training (:mod:`agents.training`) and loading.
+"""The SAC "optimal drivers": configuration (:mod:`agents.config`), training (:mod:`agents.training`) and loading.
 
 >>> import agents                                             # doctest: +SKIP
 >>> driver = agents.load(tyre=4, layout="awd")                # doctest: +SKIP

@@ -8,8 +8,8 @@
     python -m agents.export runs/tyre4_awd                # ship it into agents/models/
 
 ``train.py`` at the top of the repository calls :func:`main`. Stages and folders: see ``agents/pipeline.py``.
-Every field of the SAC configuration (``agents.config.TrainConfig``,
-defaults per cell in ``agents/sac.toml``) and of the ES configuration (``agents.finetune.ESConfig``, prefixed
+Every field of the SAC configuration (``agents.config.TrainConfig``, whose defaults ``agents/sac.toml`` overrides
+for some cells) and of the ES configuration (``agents.finetune.ESConfig``, prefixed
 ``--es-``) is a flag, generated from the dataclasses.
 """
 
@@ -41,6 +41,17 @@ def _default(f: Any) -> Any:
     return f.default_factory() if f.default is MISSING else f.default
 
 
+def _overridden_fields() -> dict[str, list[str]]:
+    """TrainConfig field -> ``"<cell> <value>"`` for each cell whose block in agents/sac.toml sets it."""
+    from .config import read_cell_overrides
+
+    out: dict[str, list[str]] = {}
+    for cell, values in read_cell_overrides().items():
+        for name, value in values.items():
+            out.setdefault(name, []).append(f"{cell} {value!r}")
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .config import TrainConfig
     from .finetune import ESConfig
@@ -54,11 +65,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
     p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
-    sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; defaults: agents/sac.toml)")
+    overridden = _overridden_fields()
+    sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; per-cell overrides: agents/sac.toml)")
     for f in fields(TrainConfig):
         if f.name not in FIXED:
+            cells = overridden.get(f.name)
+            where = f"; agents/sac.toml: {', '.join(cells)}" if cells else ""
             sac.add_argument(f"--{f.name.replace('_', '-')}", dest=f"sac_{f.name}", default=None,
-                             help=f"(default from agents/sac.toml, else {_default(f)!r})", **_flag_type(_default(f)))
+                             help=f"(default {_default(f)!r}{where})", **_flag_type(_default(f)))
     es = p.add_argument_group("ES stage (agents.finetune.ESConfig)")
     for f in fields(ESConfig):
         if f.name not in ES_SKIP:

@@ -1,4 +1,8 @@
-"""The SAC configuration: ``agents/sac.toml`` resolved for one cell, plus command-line overrides."""
+"""The SAC configuration of one cell: :class:`TrainConfig`'s defaults, the cell's overrides in ``agents/sac.toml``,
+then the command line's.
+
+The defaults live only in :class:`TrainConfig` (``python train.py --help`` shows them); ``agents/sac.toml`` holds
+nothing but ``[cell.<tyre>-<layout>]`` blocks of the values a cell changes."""
 
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 from uturn_env.env import RANDOM_START
 from uturn_env.files import write_atomic  # noqa: F401 - re-exported (its home is uturn_env.files)
+from uturn_env.paper import CELLS
 from uturn_env.params import get_layout, get_tyre
 
 HYPERPARAMS = Path(__file__).with_name("sac.toml")
@@ -22,13 +27,14 @@ HYPERPARAMS = Path(__file__).with_name("sac.toml")
 
 @dataclass
 class TrainConfig:
-    """Everything a training run depends on; saved as ``config.json`` in the run folder."""
+    """Everything a training run depends on; saved as ``config.json`` in the run folder. The field defaults are
+    the SAC drivers' hyperparameters (the only place they are set; ``agents/sac.toml`` overrides some per cell)."""
 
     tyre: int = 4
     layout: str = "awd"
     seed: int = 0
-    timesteps: int = 80000
-    n_envs: int = 4
+    timesteps: int = 80000  # environment steps (summed over n_envs)
+    n_envs: int = 4  # parallel cars of the batched env feeding one replay buffer
     learning_rate: float = 7e-4
     buffer_size: int = 300000
     batch_size: int = 256
@@ -36,24 +42,26 @@ class TrainConfig:
     n_steps: int = 1  # n-step returns in the critic targets (SB3's NStepReplayBuffer when > 1)
     tau: float = 0.01
     learning_starts: int = 2000
-    train_freq: int = 1
-    gradient_steps: int = 2
+    train_freq: int = 1  # one batched step (n_envs transitions) ...
+    gradient_steps: int = 2  # ... then this many gradient steps: 0.5 updates per transition
     net_arch: list[int] = field(default_factory=lambda: [128, 128])
-    ent_coef: str | float = "auto_0.1"
+    ent_coef: str | float = "auto_0.1"  # automatic temperature, initial value 0.1
     target_entropy: float = -2.0
     noise_std: float = 0.0  # extra correlated exploration noise on the actions (agents.training.CorrelatedNoise)
     noise_time: float = 0.3  # [s] its correlation time
-    control_period: float = 0.05
+    # environment side (UTurnEnv's defaults)
+    control_period: float = 0.05  # [s]
     progress_weight: float = 1.0
-    reference_speed: float = 20.0
-    crash_penalty: float = 10.0
-    random_starts: bool = True
+    reference_speed: float = 20.0  # [m/s]
+    crash_penalty: float = 10.0  # [s]
+    random_starts: bool = True  # train on uturn_env.RANDOM_START (small start perturbations)
     start_speed_noise: float = 1.0  # [m/s] half-width of the training start-speed noise (RANDOM_START's is 1)
     start_distance_noise: float = 0.0  # [m] spread of the training starts down the road (reset option)
-    eval_freq: int = 5000
-    eval_starts: int = 5
-    checkpoint_freq: int = 10000
-    threads: int = 1
+    # bookkeeping
+    eval_freq: int = 5000  # env steps between deterministic evaluations
+    eval_starts: int = 5  # randomised starts per evaluation, besides the nominal one
+    checkpoint_freq: int = 10000  # env steps between checkpoints (model + replay buffer)
+    threads: int = 1  # torch threads
     device: str = "cpu"
     init_from: str | None = None  # a checkpoint (model.zip) of another run whose weights start this one
     # OCP-assisted variant (agents.demos): 0 = pure RL, the default drivers
@@ -90,15 +98,12 @@ class TrainConfig:
 
 def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
             path: Path = HYPERPARAMS) -> TrainConfig:
-    """[default] of the hyperparameter file, then the cell's block, then ``overrides`` (None values skipped)."""
+    """:class:`TrainConfig`'s defaults, then the cell's block of the hyperparameter file, then ``overrides`` (None
+    values skipped)."""
     get_tyre(tyre)
     layout = get_layout(layout).name
-    try:
-        table = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ValueError(f"cannot read the hyperparameter file {path}: {err}") from err
-    merged: dict[str, Any] = dict(table.get("default", {}))
-    merged.update(table.get("cell", {}).get(f"{tyre}-{layout}", {}))
+    cells = read_cell_overrides(path)
+    merged: dict[str, Any] = dict(cells.get(f"{tyre}-{layout}", {}))
     merged.update({k: v for k, v in (overrides or {}).items() if v is not None})
     merged.update(tyre=int(tyre), layout=layout)
     known = {f.name for f in fields(TrainConfig)}
@@ -122,6 +127,25 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
             raise ValueError(f"{name} must be a number >= 0, got {value!r}")
     return config
+
+
+def read_cell_overrides(path: Path = HYPERPARAMS) -> dict[str, dict[str, Any]]:
+    """The ``[cell.<tyre>-<layout>]`` blocks of the hyperparameter file; ValueError on anything else in it (a
+    ``[default]`` block would be a second home of the defaults, which are :class:`TrainConfig`'s)."""
+    try:
+        table = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ValueError(f"cannot read the hyperparameter file {path}: {err}") from err
+    extra = sorted(set(table) - {"cell"})
+    if extra:
+        raise ValueError(f"{path}: unexpected top-level key(s) {extra}; the file holds only [cell.<tyre>-<layout>] "
+                         "blocks (per-cell overrides; the defaults are agents.config.TrainConfig's)")
+    cells = table.get("cell", {})
+    known = [f"{t}-{lay}" for t, lay in CELLS]
+    unknown = sorted(set(cells) - set(known))
+    if unknown:
+        raise ValueError(f"{path}: unknown cell block(s) {unknown}; allowed are {', '.join(known)}")
+    return cells
 
 
 def load_config(path: Path) -> TrainConfig:

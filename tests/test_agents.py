@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import agents
-from agents.config import resolve
+from agents.config import TrainConfig, resolve
 from uturn_env import UTurnEnv
 from uturn_env.evaluation import rollout
 from uturn_env.paper import CELLS
@@ -71,6 +71,25 @@ def test_config_resolution():
         resolve(1, "awd", {"gamma": 1.5})
     with pytest.raises(ValueError, match="crash_penalty must be a number >= 0, got -1"):
         resolve(1, "awd", {"crash_penalty": -1.0})
+
+
+def test_training_defaults_have_one_home(tmp_path):
+    """The defaults are TrainConfig's; the hyperparameter file holds per-cell overrides only."""
+    assert resolve(2, "rwd") == TrainConfig(tyre=2, layout="rwd")  # no block: the dataclass defaults
+    assert resolve(4, "awd") == TrainConfig(timesteps=100000)
+    second_home = tmp_path / "sac.toml"
+    second_home.write_text("[default]\ntimesteps = 1000\n\n[cell.4-awd]\ntimesteps = 100000\n")
+    with pytest.raises(ValueError, match=r"unexpected top-level key\(s\) \['default'\]"):
+        resolve(1, "awd", path=second_home)
+    typo = tmp_path / "typo.toml"
+    typo.write_text("[cell.4-AWD]\ntimesteps = 100000\n")
+    with pytest.raises(ValueError, match=r"unknown cell block\(s\) \['4-AWD'\]; allowed are 1-awd, 1-fwd"):
+        resolve(4, "awd", path=typo)
+    from agents.cli import build_parser
+
+    helps = {a.dest: a.help for a in build_parser()._actions}
+    assert helps["sac_timesteps"] == "(default 80000; agents/sac.toml: 4-awd 100000)"
+    assert helps["sac_learning_rate"] == "(default 0.0007)"
 
 
 def test_corrupt_model_file_gives_clear_error(tmp_path):

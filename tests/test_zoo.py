@@ -1,4 +1,4 @@
-"""rl-zoo3: the shipped hyperparameters are sac.toml's, the zoo trains with them, the leaderboard loads its model."""
+"""rl-zoo3: the shipped hyperparameters are TrainConfig's, the zoo trains with them, the leaderboard loads its model."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.config import resolve
+from agents.config import TrainConfig, resolve
 from agents.zoo import CONF_FILE, RandomStarts
 from uturn_env import UTurnEnv
 
@@ -30,9 +30,10 @@ def zoo_entry() -> dict:
     return yaml.safe_load(CONF_FILE.read_text())["UTurn-v0"]
 
 
-def test_zoo_file_has_the_values_of_sac_toml():
+def test_zoo_file_has_the_training_defaults():
     entry = zoo_entry()
-    default = resolve(1, "awd")  # a cell without its own block in sac.toml: the [default] values
+    default = resolve(1, "awd")  # a cell without its own block in agents/sac.toml: TrainConfig's defaults
+    assert default == TrainConfig(tyre=1, layout="awd")
     for zoo_key, field in ZOO_KEYS.items():
         assert entry[zoo_key] == getattr(default, field), zoo_key
     call = ast.parse(entry["policy_kwargs"], mode="eval").body
@@ -40,7 +41,7 @@ def test_zoo_file_has_the_values_of_sac_toml():
     kwargs = {k.arg: ast.literal_eval(k.value) for k in call.keywords}
     assert kwargs == {"net_arch": list(default.net_arch)}
     assert default.random_starts and entry["env_wrapper"] == "agents.zoo.RandomStarts"
-    # the env side of sac.toml is UTurn-v0's defaults, which the zoo gets
+    # the env side of the training defaults is UTurn-v0's defaults, which the zoo gets
     assert {k: v for k, v in default.env_kwargs().items() if k not in ("tyre", "layout")} == {
         k: p.default for k, p in inspect.signature(UTurnEnv).parameters.items()
         if k in default.env_kwargs() and k not in ("tyre", "layout")}
@@ -75,7 +76,7 @@ def test_zoo_trains_briefly_and_the_leaderboard_loads_the_model(tmp_path):
     driver = load_sb3(saved)
     model = driver.model
     assert type(model).__name__ == "SAC"
-    # the zoo used sac.yml: sac.toml's batch, update ratio, network and entropy target; and it did train
+    # the zoo used sac.yml: the training defaults' batch, update ratio, network and entropy target; and it trained
     assert (model.batch_size, model.gradient_steps, model.target_entropy) == (256, 2, -2.0)
     assert model.policy.net_arch == [128, 128]
     assert model._n_updates > 0

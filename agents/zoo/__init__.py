@@ -1,7 +1,7 @@
 """Hyperparameters of the SAC drivers for the RL Baselines3 Zoo (``rl_zoo3``), and the wrapper they name.
 
-``agents/zoo/sac.yml`` holds ``UTurn-v0``'s entry in the zoo's format, with the values of ``agents/sac.toml``
-``[default]``; train any cell with
+``agents/zoo/sac.yml`` holds ``UTurn-v0``'s entry in the zoo's format, with the defaults of
+``agents.config.TrainConfig``; train any cell with
 
     python -m rl_zoo3.train --algo sac --env UTurn-v0 --gym-packages uturn_env \\
         --conf-file agents/zoo/sac.yml --env-kwargs tyre:4 layout:"'awd'"
@@ -21,7 +21,7 @@ CONF_FILE = Path(__file__).resolve().parent / "sac.yml"
 
 
 class RandomStarts(gym.Wrapper):
-    """Every reset is a ``uturn_env.RANDOM_START`` start (``random_starts = true`` in ``agents/sac.toml``);
+    """Every reset is a ``uturn_env.RANDOM_START`` start (``TrainConfig.random_starts``, True by default);
     options passed to ``reset`` override those of the set."""
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:

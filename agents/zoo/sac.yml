@@ -1,8 +1,8 @@
-# SAC hyperparameters of UTurn-v0 for the RL Baselines3 Zoo (rl_zoo3), the values of agents/sac.toml [default].
+# SAC hyperparameters of UTurn-v0 for the RL Baselines3 Zoo (rl_zoo3): agents.config.TrainConfig's defaults.
 #   python -m rl_zoo3.train --algo sac --env UTurn-v0 --gym-packages uturn_env \
 #       --conf-file agents/zoo/sac.yml --env-kwargs tyre:4 layout:"'awd'"
-# The cell (tyre 1-4, layout awd / fwd / rwd) comes from --env-kwargs; sac.toml's per-cell blocks change only
-# n_timesteps (4-awd: 100000), pass it with -n. The zoo uses one DummyVecEnv of n_envs cars, where train.py uses
+# The cell (tyre 1-4, layout awd / fwd / rwd) comes from --env-kwargs; agents/sac.toml's per-cell blocks change
+# only n_timesteps (4-awd: 100000), pass it with -n. The zoo uses one DummyVecEnv of n_envs cars, where train.py uses
 # the native batched env: the same transitions, per step and per update.
 UTurn-v0:
   n_timesteps: 80000           # environment steps, summed over n_envs
@@ -19,4 +19,4 @@ UTurn-v0:
   ent_coef: 'auto_0.1'
   target_entropy: -2.0
   policy_kwargs: "dict(net_arch=[128, 128])"
-  env_wrapper: agents.zoo.RandomStarts   # train on uturn_env.RANDOM_START (sac.toml: random_starts = true)
+  env_wrapper: agents.zoo.RandomStarts   # train on uturn_env.RANDOM_START (TrainConfig: random_starts = True)
