@@ -1,10 +1,13 @@
 """Drivers for the leaderboard: the built-in ones, the training runs, and user plug-ins.
 
 Every driver is a callable ``obs -> action`` (``np.ndarray`` of shape (2,) in [-1, 1]); if it has ``reset()`` that is
-called at each episode start (:func:`uturn_env.evaluation.rollout`). The leaderboard works on :class:`DriverSource`
-objects: a name and ``make(tyre, layout)`` that returns the driver for one cell, or ``None`` where the source has no
-driver for that cell (no shipped optimum, no trained model, a run trained on another cell), so the cell is skipped
-for that source instead of failing.
+called at each episode start (:func:`uturn_env.evaluation.rollout`). Every driver drives the env's own control
+period (0.05 s, ``UTurnEnv``'s default): a driver that declares another one (a ``control_period`` attribute on it
+or on its ``config``, e.g. a SAC run trained at another period) is refused (:func:`check_control_period`).
+
+The leaderboard works on :class:`DriverSource` objects: a name and ``make(tyre, layout)`` that returns the driver
+for one cell, or ``None`` where the source has no driver for that cell (no shipped optimum, no trained model, a run
+trained on another cell), so the cell is skipped for that source instead of failing.
 
 Built-in sources (``--drivers``):
 
@@ -44,6 +47,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import json
+import math
 import re
 import zipfile
 from collections.abc import Callable, Sequence
@@ -83,6 +87,20 @@ class DriverSource:
         if key not in self._cache:
             self._cache[key] = self.factory(*key)
         return self._cache[key]
+
+
+def check_control_period(name: str, driver: Any, period: float) -> None:
+    """DriverSpecError unless the control period ``driver`` declares (``driver.control_period`` or
+    ``driver.config.control_period``; none declared: any) is ``period``, the env's."""
+    for holder in (driver, getattr(driver, "config", None)):
+        declared = getattr(holder, "control_period", None)
+        if declared is None:
+            continue
+        if isinstance(declared, bool) or not isinstance(declared, (int, float)) \
+                or not math.isclose(float(declared), period, rel_tol=1e-9):
+            raise DriverSpecError(f"driver {name!r} declares control_period {declared!r} s; the leaderboard drives "
+                                  f"every driver at the env's control period, {period!r} s (allowed: {period!r} or "
+                                  "no control_period)")
 
 
 # ------------------------------------------------------------------------------------------------------- built-ins
@@ -346,5 +364,5 @@ def resolve_sources(drivers: Sequence[str] | None = None, plugins: Sequence[str]
     return sources
 
 
-__all__ = ["BUILTIN_NAMES", "DriverSource", "DriverSpecError", "SB3Driver", "builtin_sources", "discover_runs",
-           "load_callable", "load_sb3", "plugin_source", "resolve_sources", "run_cell", "run_source"]
+__all__ = ["BUILTIN_NAMES", "DriverSource", "DriverSpecError", "SB3Driver", "builtin_sources", "check_control_period",
+           "discover_runs", "load_callable", "load_sb3", "plugin_source", "resolve_sources", "run_cell", "run_source"]

@@ -19,6 +19,9 @@ Per driver and cell, the same fixed, seeded test for everyone (re-running reprod
   above, starts from twice their box, mass / yaw inertia +-10 % and tyre friction D +-5 % with 1 % sensor noise):
   finish rate and mean time of the finished ones. The driver is not told which case it drives.
 
+Every driver drives the env's control period (0.05 s, ``UTurnEnv``'s default); one that declares another
+(``control_period`` on it or on its ``config``) is refused with an error, not scored at its own period.
+
 Writes ``<out>/leaderboard.md`` (also printed), ``<out>/leaderboard.csv``, ``<out>/leaderboard.json`` and one figure
 per cell ``<out>/leaderboard/cell_tyre{T}_{layout}.png`` (paths on the road, V, delta, beta against ss, each driver
 over the optimum), all written atomically. ``<out>`` is ``results/`` by default.
@@ -40,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from eval.drivers import RUNS, DriverSource, DriverSpecError, resolve_sources
+from eval.drivers import RUNS, DriverSource, DriverSpecError, check_control_period, resolve_sources
 from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
@@ -132,15 +135,6 @@ def _seed_globals(seed: int) -> None:
         torch.manual_seed(seed)
 
 
-def _control_period(driver: Any) -> float:
-    """The control period a driver was made for (a trained run's config), else the env default 0.05 s."""
-    for holder in (driver, getattr(driver, "config", None)):
-        value = getattr(holder, "control_period", None)
-        if isinstance(value, (int, float)) and value > 0:
-            return float(value)
-    return 0.05
-
-
 def _run(env: Any, driver: Any, seed: int, options: dict[str, Any] | None) -> Episode:
     _seed_globals(seed)
     return rollout(env, driver, seed=seed, options=options)
@@ -156,9 +150,11 @@ def _gap(time: float, reference: float) -> float:
 
 
 def evaluate_driver(name: str, driver: Any, tyre: int, layout: str, optimum: Any | None = None) -> tuple[Row, Episode]:
-    """All the leaderboard's metrics for one driver in one cell, and its nominal run."""
-    period = _control_period(driver)
-    env = UTurnEnv(tyre, layout, control_period=period)
+    """All the leaderboard's metrics for one driver in one cell, and its nominal run; every driver at the env's
+    control period (DriverSpecError for a driver that declares another)."""
+    env = UTurnEnv(tyre, layout)
+    period = env.control_period
+    check_control_period(name, driver, period)
     try:
         nominal = _run(env, driver, 0, None)
         randoms = [_run(env, driver, seed, dict(RANDOM_START)) for seed in RANDOM_STARTS]
@@ -183,9 +179,11 @@ def evaluate_driver(name: str, driver: Any, tyre: int, layout: str, optimum: Any
 
 
 def robustness_runs(driver: Any, tyre: int, layout: str, cases: Sequence[Case],
-                    control_period: float = 0.05) -> list[Episode]:
-    """Drive every case of a robustness set (the driver is not told which)."""
-    return [_run(case.env(tyre, layout, control_period), driver, case.seed, case.options) for case in cases]
+                    control_period: float | None = None) -> list[Episode]:
+    """Drive every case of a robustness set (the driver is not told which), at the env's control period unless
+    ``control_period`` [s] is given."""
+    kwargs = {} if control_period is None else {"control_period": control_period}
+    return [_run(case.env(tyre, layout, **kwargs), driver, case.seed, case.options) for case in cases]
 
 
 def _rank_key(row: Row) -> tuple[float, float, float, str]:

@@ -51,9 +51,12 @@ def make_driver(spec: str, tyre: int, layout: str) -> Any:
 
 
 def drive(driver: Any, tyre: int, layout: str) -> Episode:
-    """One run of ``driver`` from the nominal start, at the control period it was made for (default 0.05 s)."""
-    period = getattr(getattr(driver, "config", None), "control_period", None) or 0.05
-    return rollout(UTurnEnv(tyre, layout, control_period=float(period)), driver, seed=0)
+    """One run of ``driver`` from the nominal start, at the env's control period (as on the leaderboard)."""
+    from eval.drivers import check_control_period
+
+    env = UTurnEnv(tyre, layout)
+    check_control_period(getattr(driver, "__name__", type(driver).__name__), driver, env.control_period)
+    return rollout(env, driver, seed=0)
 
 
 def episode_states(episode: Episode, times: np.ndarray) -> np.ndarray:

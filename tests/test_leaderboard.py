@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from eval import leaderboard
-from eval.drivers import DriverSource, DriverSpecError, discover_runs, plugin_source, resolve_sources
+from eval.drivers import (
+    DriverSource,
+    DriverSpecError,
+    check_control_period,
+    discover_runs,
+    plugin_source,
+    resolve_sources,
+)
 from uturn_env.ocp import optimum_path
 
 #: Gravel FWD: one of the cells whose optimum, replayed open loop, stays on the road (results/replay.md: in most
@@ -42,6 +49,10 @@ def plugin_module(tmp_path_factory: pytest.TempPathFactory):
 
         def not_a_driver(tyre, layout):
             return 42
+
+        def coarse_follower(tyre, layout):  # a driver made for a control period other than the env's
+            from uturn_env.drivers import PathFollower
+            return PathFollower(tyre=tyre, control_period=0.1)
 
         def three_args(a, b, c):
             return None
@@ -191,6 +202,27 @@ def test_bad_builtin_name_and_cell(capsys, tmp_path) -> None:
         with pytest.raises(SystemExit):
             leaderboard.main([*argv, "--out", str(tmp_path)])
         assert value in capsys.readouterr().err
+
+
+def test_a_driver_with_another_control_period_is_refused(capsys, tmp_path) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        leaderboard.main(["--cells", CELL_ARG, "--drivers", "none", "--driver", "tests_lb_plugins:coarse_follower",
+                          "--out", str(tmp_path), "--quiet"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert ("driver 'tests_lb_plugins:coarse_follower' declares control_period 0.1 s; the leaderboard drives every "
+            "driver at the env's control period, 0.05 s") in err
+    assert list(tmp_path.iterdir()) == []  # refused before anything was scored or written
+    trained = type("Trained", (), {"config": type("Config", (), {"control_period": 0.02})(),
+                                   "__call__": lambda self, obs: np.zeros(2)})()
+    with pytest.raises(DriverSpecError, match="driver 'run:x' declares control_period 0.02 s"):
+        leaderboard.evaluate_driver("run:x", trained, *CELL)
+    # every built-in driver is made for the env's period (runs/ is this machine's, not checked here)
+    period = leaderboard.UTurnEnv(*CELL).control_period
+    for source in resolve_sources(["ocp", "env-optimum", "ocp-tracker", "reference", "sac", "sac-es"]):
+        driver = source.make(*CELL)
+        assert driver is not None, source.name
+        check_control_period(source.name, driver, period)
 
 
 def test_parse_cells() -> None:
