@@ -57,8 +57,9 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-RUNS = ROOT / "runs"
+from eval import project_path
+
+RUNS = project_path("runs")  # the checkout's runs/ when run from one; installed, ./runs
 BUILTIN_NAMES = ("ocp", "env-optimum", "ocp-tracker", "reference", "sac", "sac-es", "runs")
 SB3_ALGOS = ("SAC", "TD3", "PPO", "DDPG", "A2C")
 

@@ -5,9 +5,8 @@
     python -m eval.leaderboard --driver my_model.zip --algo TD3 --driver mine=my_pkg.drivers:make
     python -m eval.leaderboard --out /tmp/board --no-figures
 
-Drivers: see :mod:`eval.drivers` (built-ins ``ocp``, ``reference``, ``sac``, ``sac-es``, ``run:<name>``, ``runs``;
-plug-ins
-``--driver path.zip`` and ``--driver package.module:function``).
+Drivers: see :mod:`eval.drivers` (the built-ins of ``--drivers``; the plug-ins ``--driver path.zip`` and
+``--driver package.module:function``).
 
 Per driver and cell, the same fixed, seeded test for everyone (re-running reproduces every number):
 
@@ -43,7 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from eval.drivers import RUNS, DriverSource, DriverSpecError, check_control_period, resolve_sources
+from eval import project_path
+from eval.drivers import BUILTIN_NAMES, RUNS, DriverSource, DriverSpecError, check_control_period, resolve_sources
 from uturn_env import RANDOM_START, TYRES, U_TURN, UTurnEnv
 from uturn_env.dynamics import BETA, SN, V
 from uturn_env.evaluation import Episode, rollout
@@ -51,9 +51,7 @@ from uturn_env.files import write_atomic
 from uturn_env.paper import CELLS, LAYOUT_NAMES, TABLE4, TYRE_NUMBERS, cell_name
 from uturn_env.robustness import ROBUSTNESS_CASES, Case, robustness_set
 
-ROOT = Path(__file__).resolve().parents[1]
-# results/ of the checkout when run from one; installed (no pyproject.toml beside the package), ./results
-RESULTS = ROOT / "results" if (ROOT / "pyproject.toml").is_file() else Path("results")
+RESULTS = project_path("results")  # the checkout's results/ when run from one; installed, ./results
 RANDOM_STARTS = tuple(range(20))  # seeds of the randomised starts, the same for every driver
 
 
@@ -414,14 +412,14 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cells", default="all", help="comma-separated cells TYRE-LAYOUT, e.g. 4-awd,1-fwd "
                         "(default: all 12)")
-    parser.add_argument("--drivers", default=None, help="comma-separated built-in drivers: ocp, reference, sac, "
-                        "sac-es, run:<name>, runs (default: all; 'none' for plug-ins only)")
+    parser.add_argument("--drivers", default=None, help="comma-separated built-in drivers: "
+                        f"{', '.join(BUILTIN_NAMES)}, run:<name> (default: all; 'none' for plug-ins only)")
     parser.add_argument("--driver", action="append", default=[], metavar="[LABEL=]SPEC",
                         help="plug-in driver, repeatable: path/to/model.zip (stable-baselines3) or "
                         "package.module:function (a driver obs -> action, or a factory (tyre, layout) -> driver)")
     parser.add_argument("--algo", default=None, help="algorithm of the .zip plug-ins: SAC, TD3, PPO, DDPG, A2C "
                         "(default: read from the file, else tried in turn)")
-    parser.add_argument("--runs-dir", type=Path, default=RUNS, help="where training runs live (default: runs/)")
+    parser.add_argument("--runs-dir", type=Path, default=RUNS, help=f"where training runs live (default: {RUNS})")
     parser.add_argument("--out", type=Path, default=RESULTS, help="output folder (default: results/)")
     parser.add_argument("--no-figures", action="store_true", help="skip the per-cell figures")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the table")

@@ -48,7 +48,14 @@ def test_wheel_carries_packages_data_and_drivers(wheel_names):
     assert not [name for name in wheel_names if name.startswith(("tests/", "runs/", "results/"))]
 
 
-def test_leaderboard_writes_into_the_checkouts_results_from_a_checkout():
-    from eval.leaderboard import RESULTS
+def test_leaderboard_uses_the_checkouts_folders_from_a_checkout_else_the_working_directory(tmp_path):
+    from eval import project_path
+    from eval.drivers import RUNS
+    from eval.leaderboard import RESULTS, build_parser
 
-    assert RESULTS == ROOT / "results"
+    assert RESULTS == ROOT / "results" and RUNS == ROOT / "runs"
+    assert project_path("runs", root=tmp_path) == Path("runs")  # installed: no pyproject.toml beside the packages
+    (tmp_path / "pyproject.toml").write_text("")
+    assert project_path("runs", root=tmp_path) == tmp_path / "runs"
+    helps = {a.dest: a.help for a in build_parser()._actions}
+    assert "ocp, env-optimum, ocp-tracker, reference, sac, sac-es, runs, run:<name>" in helps["drivers"]
