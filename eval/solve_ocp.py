@@ -198,12 +198,12 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("--env: give either --all or both --tyre and --layout")
         cells = list(ocp.CHAIN) if args.all else [(args.tyre, args.layout)]
         out = args.out or ocp.env_optimum_path(1, "awd").parent
-        results = solve_env_cells(cells, out, args.verbose)
+        env_results = solve_env_cells(cells, out, args.verbose)
         if args.all:
             target = ROOT / "results" / "env_optimum.md"
-            write_atomic(target, env_markdown(results))
+            write_atomic(target, env_markdown(env_results))
             print(f"wrote {target}")
-        failed = [cell for cell, r in results.items() if not r.success]
+        failed = [cell for cell, r in env_results.items() if not r.success]
         if failed:
             raise SystemExit(f"not converged or not finished: {failed}")
         return

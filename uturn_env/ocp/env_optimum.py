@@ -498,7 +498,7 @@ def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | No
         tyre, layout: the cell (the default env: driver limits, 0.05 s control period, 5 substeps).
         warm_start: the initial guess; the cell's shipped OCP optimum by default.
         margin: [m] distance kept from the road edges (:data:`ROAD_MARGIN`).
-        n_steps: the number of control periods N to start from (default: as many as the OCP time needs); it
+        n_steps: the number of control periods N to start from (default: as many as the warm start's time needs); it
             is decreased while the finish could be reached a step earlier (ss_{N-1} <= L - FINISH_GAP active) and
             increased while it cannot be reached (ss_N >= L + FINISH_GAP active), at most ``max_tries`` solves.
         exit_conditions: impose Table 3's beta = Omega = alpha = 0 at the exit (the OCP's finish).
@@ -517,7 +517,8 @@ def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | No
     cell_tyre = replace(TYRES[tyre], D=TYRES[tyre].D * friction_scale) if friction_scale != 1.0 else tyre
     env = UTurnEnv(cell_tyre, layout)
     dt = env.control_period
-    n = n_steps if n_steps is not None else int(math.ceil(ocp.manoeuvre_time / dt))
+    guess_time = guess_from.manoeuvre_time if isinstance(guess_from, OCPResult) else len(guess_from.actions) * dt
+    n = n_steps if n_steps is not None else int(math.ceil(guess_time / dt))
     options = {"tol": 1e-8, "max_iter": 400, "mu_init": 1e-3, "print_level": 5 if verbose else 0, "sb": "yes",
                "linear_solver": "mumps", "mumps_pivot_order": 5}
     options.update(ipopt_options or {})

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -70,6 +69,39 @@ class TrackerWeights:
     terminal_scale: float = 1.0
 
 
+#: The grid :data:`TUNED` is chosen from: lateral offset (SN), heading (ALPHA), speed (V) and action weights.
+TUNING_GRID: tuple[tuple[float, ...], ...] = ((20.0, 200.0, 2000.0), (8.0, 80.0, 800.0), (1.0, 200.0, 1000.0),
+                                              (1.0, 3.0))
+#: The seeds TUNED is chosen on (``RANDOM_START``), not the leaderboard's 0-19, which score it.
+TUNING_SEEDS = tuple(range(1000, 1020))
+
+#: Per cell (tyre, layout): the weights on SN, ALPHA and V and the action weight of :class:`TrackerWeights` (the
+#: other weights as its defaults). Chosen by measurement (``python -m eval.tracker --tune``): for each cell the
+#: first point of :data:`TUNING_GRID` (in its order) with the most finished randomised starts on
+#: :data:`TUNING_SEEDS`.
+TUNED: dict[tuple[int, str], tuple[float, float, float, float]] = {
+    (1, "awd"): (20.0, 80.0, 1.0, 1.0), (1, "fwd"): (20.0, 8.0, 1.0, 1.0), (1, "rwd"): (20.0, 80.0, 200.0, 1.0),
+    (2, "awd"): (20.0, 8.0, 1000.0, 1.0), (2, "fwd"): (20.0, 8.0, 1000.0, 1.0),
+    (2, "rwd"): (20.0, 8.0, 1000.0, 3.0),
+    (3, "awd"): (20.0, 80.0, 200.0, 1.0), (3, "fwd"): (20.0, 800.0, 1000.0, 1.0),
+    (3, "rwd"): (20.0, 8.0, 1.0, 3.0),
+    (4, "awd"): (20.0, 8.0, 1000.0, 3.0), (4, "fwd"): (20.0, 8.0, 1.0, 3.0), (4, "rwd"): (20.0, 800.0, 200.0, 1.0),
+}
+
+
+def grid_weights(sn: float, alpha: float, speed: float, action: float) -> TrackerWeights:
+    """:class:`TrackerWeights` with these weights on SN, ALPHA, V and the actions, the others as its defaults."""
+    base = TrackerWeights()
+    return TrackerWeights(state={**base.state, SN: sn, ALPHA: alpha, V: speed}, action=(action, action))
+
+
+def tuned_weights(tyre: int, layout: str) -> TrackerWeights:
+    """The weights of :data:`TUNED` for a cell (the defaults for a cell not in it)."""
+    if (tyre, layout) not in TUNED:
+        return TrackerWeights()
+    return grid_weights(*TUNED[(tyre, layout)])
+
+
 def state_from_obs(obs: np.ndarray, model: Model, road: Road) -> np.ndarray:
     """The 16 simulator states (14 states, steer, torque) from an observation (inverse of
     :func:`uturn_env.episode.observe`; exact up to the observation's float32 rounding, for any car on the road)."""
@@ -110,7 +142,6 @@ class Tracker:
     a_ref: np.ndarray  # (n + 1, 2) the action taken from each reference state (the last one repeated)
     gains: np.ndarray  # (n + 1, 2, 15) on the tracked deviations (TRACKED order, SI units)
     control_period: float = 0.05
-    last_compute_time: float = 0.0
 
     def reset(self) -> None:
         pass
@@ -135,14 +166,24 @@ def _tangents(ss: np.ndarray, z: np.ndarray) -> np.ndarray:
     return np.gradient(z, ss, axis=0)
 
 
-def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
-                 weights: TrackerWeights | None = None) -> Tracker:
-    """The TV-LQR tracker of a cell around ``reference`` (the shipped env optimum by default)."""
+@dataclass(frozen=True)
+class Linearisation:
+    """The env step linearised along a reference, projected onto ss = ss_ref (module docstring): A~_k (n, 15, 15)
+    and B~_k (n, 15, 2) on the TRACKED deviations, SI units."""
+
+    a: np.ndarray
+    b: np.ndarray
+
+
+def step_jacobians(env: UTurnEnv, reference: EnvOptimum) -> tuple[np.ndarray, np.ndarray]:
+    """(A_k, B_k): dF/dz (n, 16, 16) and dF/da (n, 16, 2) of the env step at every reference step (z_k, a_k),
+    with the modes the reference's own step takes there held (:func:`~uturn_env.ocp.env_optimum.run_modes`: the
+    road segment and the drive/brake torque split at every RK4 stage point, and which wheels the brake lock holds
+    at omega = 0 after every substep). A wheel the reference's step locks has zero derivatives there, as the env's
+    lock (a projection onto omega = 0) has for a small deviation; the road curvature and the split are those of
+    the reference's stage points."""
     import casadi as ca
 
-    reference = reference if reference is not None else load_env_optimum(tyre, layout)
-    weights = weights or TrackerWeights()
-    env = UTurnEnv(tyre, layout)
     _, step_held = env_step_functions(env)
     z, a, ks, kts, locks = (ca.SX.sym(name, size) for name, size in
                             (("z", N_SIM), ("a", 2), ("K", stage_count(env)), ("kt", stage_count(env)),
@@ -151,23 +192,41 @@ def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
     jac = ca.Function("env_step_jacobian", [z, a, ks, kts, locks], [ca.jacobian(out, z), ca.jacobian(out, a)])
     n = len(reference.actions)
     z_ref = reference.states[: n + 1]
-    ss_ref = z_ref[:, SS]
-    tangent = _tangents(ss_ref, z_ref)
     curvature, split, locked = run_modes(env, z_ref, reference.actions, step_held)  # the reference's smooth pieces
-    idx = list(TRACKED)
-    q = np.array([weights.state.get(i, 0.0) for i in idx]) / Z_SCALE[idx] ** 2
-    r = np.diag(weights.action)
     a_big, b_big = jac.map(n)(z_ref[:n].T, reference.actions.T, curvature.T, split.T, locked.T)
     a_all = np.asarray(a_big).reshape(N_SIM, n, N_SIM).transpose(1, 0, 2)
     b_all = np.asarray(b_big).reshape(N_SIM, n, 2).transpose(1, 0, 2)
-    p = np.diag(q) * weights.terminal_scale
-    gains = np.zeros((n + 1, 2, len(idx)))
+    return a_all, b_all
+
+
+def linearise(env: UTurnEnv, reference: EnvOptimum) -> Linearisation:
+    """:func:`step_jacobians` projected onto the planes ss = ss_ref of the next step ends, ss dropped."""
+    a_all, b_all = step_jacobians(env, reference)
+    n = len(reference.actions)
+    z_ref = reference.states[: n + 1]
+    tangent = _tangents(z_ref[:, SS], z_ref)
+    idx = list(TRACKED)
     e_ss = np.zeros(N_SIM)
     e_ss[SS] = 1.0
-    for k in range(n - 1, -1, -1):
+    a_proj = np.empty((n, len(idx), len(idx)))
+    b_proj = np.empty((n, len(idx), 2))
+    for k in range(n):
         proj = np.eye(N_SIM) - np.outer(tangent[k + 1], e_ss)  # onto ss = ss_ref at the next step end
-        a_k = (proj @ a_all[k])[np.ix_(idx, idx)]
-        b_k = (proj @ b_all[k])[idx]
+        a_proj[k] = (proj @ a_all[k])[np.ix_(idx, idx)]
+        b_proj[k] = (proj @ b_all[k])[idx]
+    return Linearisation(a=a_proj, b=b_proj)
+
+
+def lqr_gains(linear: Linearisation, weights: TrackerWeights) -> np.ndarray:
+    """The gains K_k (n + 1, 2, 15) of the backward Riccati recursion on ``linear`` (the last one repeated)."""
+    idx = list(TRACKED)
+    q = np.array([weights.state.get(i, 0.0) for i in idx]) / Z_SCALE[idx] ** 2
+    r = np.diag(weights.action)
+    n = len(linear.a)
+    p = np.diag(q) * weights.terminal_scale
+    gains = np.zeros((n + 1, 2, len(idx)))
+    for k in range(n - 1, -1, -1):
+        a_k, b_k = linear.a[k], linear.b[k]
         s = r + b_k.T @ p @ b_k
         gain = -np.linalg.solve(s, b_k.T @ p @ a_k)
         gains[k] = gain
@@ -175,13 +234,24 @@ def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
         p = np.diag(q) + gain.T @ r @ gain + a_cl.T @ p @ a_cl
         p = 0.5 * (p + p.T)
     gains[n] = gains[n - 1]
+    return gains
+
+
+def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
+                 weights: TrackerWeights | None = None, linear: Linearisation | None = None) -> Tracker:
+    """The TV-LQR tracker of a cell around ``reference`` (the shipped env optimum by default), with ``weights``
+    (:func:`tuned_weights` of the cell by default); ``linear``: its :func:`linearise` if already computed."""
+    reference = reference if reference is not None else load_env_optimum(tyre, layout)
+    weights = weights or tuned_weights(tyre, layout)
+    env = UTurnEnv(tyre, layout)
+    linear = linear if linear is not None else linearise(env, reference)
+    n = len(reference.actions)
+    z_ref = reference.states[: n + 1]
     a_ref = np.vstack([reference.actions, reference.actions[-1:]])
-    return Tracker(reference=reference, model=env.model, road=env.road, ss_ref=ss_ref, z_ref=z_ref, a_ref=a_ref,
-                   gains=gains, control_period=env.control_period)
+    return Tracker(reference=reference, model=env.model, road=env.road, ss_ref=z_ref[:, SS], z_ref=z_ref,
+                   a_ref=a_ref, gains=lqr_gains(linear, weights), control_period=env.control_period)
 
 
-def _check_shapes(tracker: Tracker) -> Any:  # pragma: no cover - a debugging aid
-    return tracker.gains.shape, tracker.z_ref.shape
-
-
-__all__ = ["TRACKED", "Tracker", "TrackerWeights", "make_tracker", "state_from_obs"]
+__all__ = ["TRACKED", "TUNED", "TUNING_GRID", "TUNING_SEEDS", "Linearisation", "Tracker", "TrackerWeights",
+           "grid_weights", "linearise", "lqr_gains", "make_tracker", "state_from_obs", "step_jacobians",
+           "tuned_weights"]

@@ -1,0 +1,94 @@
+"""ocp-tracker (uturn_env.ocp.tracker): the TV-LQR around the env optimum."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uturn_env import RANDOM_START, UTurnEnv
+from uturn_env.dynamics import OMEGA_F, OMEGA_R
+from uturn_env.evaluation import rollout
+from uturn_env.ocp import CHAIN, ActionReplayDriver, load_env_optimum
+from uturn_env.ocp.env_optimum import EnvOptimum, env_step_functions, wheel_locks
+from uturn_env.ocp.tracker import TUNED, make_tracker, state_from_obs, step_jacobians
+
+CELL = (4, "fwd")
+#: A randomised start of CELL (0.48 m right of the centre line, heading -0.03 rad) that the env optimum replayed
+#: open loop leaves the road from, not one of the leaderboard's seeds 0-19.
+PERTURBED_SEED = 1001
+
+
+@pytest.fixture(scope="module")
+def tracker():
+    return make_tracker(*CELL)
+
+
+def test_nominal_start_reproduces_the_env_optimum(tracker):
+    """From the nominal start the deviation is zero (up to the observation's float32 rounding), so the feedback
+    is too: the tracker drives the env optimum's own actions and time."""
+    reference = load_env_optimum(*CELL)
+    episode = rollout(UTurnEnv(*CELL), tracker, seed=0)
+    assert episode.finished
+    assert abs(episode.time - reference.manoeuvre_time) < 1e-6
+
+
+def test_feedback_finishes_a_start_the_open_loop_replay_does_not(tracker):
+    env = UTurnEnv(*CELL)
+    open_loop = rollout(env, ActionReplayDriver(load_env_optimum(*CELL).actions), seed=PERTURBED_SEED,
+                        options=dict(RANDOM_START))
+    closed_loop = rollout(env, tracker, seed=PERTURBED_SEED, options=dict(RANDOM_START))
+    assert open_loop.termination == "off_road"
+    assert closed_loop.finished
+
+
+def test_state_from_obs_inverts_the_observation():
+    env = UTurnEnv(*CELL)
+    obs, _ = env.reset(seed=3, options=dict(RANDOM_START))
+    driver = ActionReplayDriver(load_env_optimum(*CELL).actions)
+    scale = np.array([20.0, 0.5, 1.0, 70.0, 70.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 100.0, 5.0, 1.0, 0.5, 0.3])
+    worst = 0.0
+    for _ in range(60):
+        worst = max(worst, float(np.max(np.abs(state_from_obs(obs, env.model, env.road) - env.sim_state) / scale)))
+        obs, _, terminated, _, _ = env.step(driver(obs))
+        if terminated:
+            break
+    assert worst < 1e-5
+
+
+def test_every_cell_has_tuned_weights():
+    assert set(TUNED) == set(CHAIN)
+
+
+def test_jacobians_hold_the_reference_wheel_lock():
+    """The tracker's A_k is the env step's own derivative, with a wheel the reference's step locks held at omega = 0
+    (zero derivatives): compared with forward differences of the env's real step (clips and lock included) along
+    a run that brakes both wheels to the lock and lets them go again."""
+    env = UTurnEnv(3, "fwd")
+    env.reset()
+    states, actions = [env.sim_state], []
+    for k in range(24):
+        action = np.array([0.0, -1.0 if k < 12 else 1.0])
+        env.step(action)
+        states.append(env.sim_state)
+        actions.append(action)
+    z, a = np.array(states), np.array(actions)
+    locked = wheel_locks(env, z, a).any(axis=1)
+    assert locked[7:20].all() and not locked[:6].any()  # the run locks the wheels, and not from the start
+    reference = EnvOptimum(tyre=3, layout="fwd", actions=a, states=z, manoeuvre_time=np.nan, exit_speed=np.nan,
+                           nlp_time=np.nan, ocp_time=np.nan, margin=0.0, friction_scale=1.0, exit_conditions=False,
+                           control_period=env.control_period, substeps=env.integrator.substeps, status="",
+                           success=False, iterations=0, wall_time=0.0)
+    jac_z, _ = step_jacobians(env, reference)
+    step = env_step_functions(env)[0]
+    for k in (*range(1, 6), *range(8, 19)):  # clear of the lock's onset and release and of the first step's kink
+        base = np.asarray(step(z[k], a[k])).ravel()
+        fd = np.empty((len(base), len(base)))
+        for i in range(len(base)):
+            e = 1e-6 * max(1.0, abs(z[k, i]))
+            dz = np.zeros(len(base))
+            dz[i] = e
+            fd[:, i] = (np.asarray(step(z[k] + dz, a[k])).ravel() - base) / e
+        scale = np.maximum(1.0, np.abs(fd))
+        assert np.max(np.abs(jac_z[k] - fd) / scale) < 1e-3, k
+        if locked[k]:
+            assert np.all(jac_z[k][[OMEGA_R, OMEGA_F]] == 0.0)
