@@ -56,7 +56,12 @@ def training(results: Path = RESULTS) -> str:
     return _section(results / "training.md")
 
 
-BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training}
+def shipped(results: Path = RESULTS) -> str:
+    return _section(results / "shipped.md")
+
+
+BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training,
+                                            "shipped": shipped}
 
 
 def _pattern(name: str) -> re.Pattern[str]:

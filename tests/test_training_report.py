@@ -1,0 +1,23 @@
+"""eval.training_report: the shipped-drivers table takes each number from its source file."""
+
+import json
+
+import agents
+from eval.training_report import shipped
+
+
+def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
+    row = {"tyre": 3, "layout": "fwd", "driver": agents.DEFAULT_VARIANT, "termination": "finished",
+           "gap_ocp_pct": 1.234, "random_finish_rate": 0.95, "robust_finish_rate": 0.9}
+    other = {**row, "driver": "sac", "gap_ocp_pct": 9.0}  # another driver's row must not be used
+    (tmp_path / "leaderboard.json").write_text(json.dumps({"rows": [row, other]}))
+    (tmp_path / "grip.json").write_text(json.dumps([{"tyre": 3, "layout": "fwd", "time": 7.0,
+                                                     "scaled": {"0.95": {"time": 7.1, "gap_pct": 1.43}}}]))
+    text = shipped(tmp_path, tmp_path)
+    line = next(x for x in text.splitlines() if x.startswith("| 3-fwd |"))
+    meta = json.loads((agents.model_folder(3, "fwd") / "meta.json").read_text())
+    made = f"`{meta['command']}`" if meta.get("from_scratch") else "hand-made chain (legacy)"
+    assert line.startswith(f"| 3-fwd | {made} | +1.23 |") and line.endswith("| 19/20 | 45/50 | +1.43 |"), line
+    assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
+    # a cell without leaderboard or grip results says so instead of inventing a number
+    assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith("| - | - | - |")
