@@ -1,4 +1,5 @@
-"""Atomic file writes: a reader sees the old file or the whole new one, never a half-written one.
+"""Atomic file writes (a reader sees the old file or the whole new one, never a half-written one), and the checked
+read of the project's ``.npz`` files.
 
 Every file the project writes (results, optima, models, checkpoints, figures, compiled libraries) goes through
 :func:`atomic_path` -- directly, for libraries that write the file themselves (``np.savez``, a stable-baselines3
@@ -15,8 +16,9 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-__all__ = ["atomic_path", "write_atomic"]
+__all__ = ["atomic_path", "read_npz", "write_atomic"]
 
 
 def _umask() -> int:
@@ -56,3 +58,18 @@ def write_atomic(path: str | os.PathLike[str], content: str | bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(content.encode() if isinstance(content, str) else content)
     return path
+
+
+def read_npz(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+    """Every array of the ``.npz`` file ``path`` (no pickles); FileNotFoundError when it is missing, ValueError naming
+    ``what`` it should have been when it cannot be read."""
+    import numpy as np
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, ValueError ...
+        raise ValueError(f"{path} is not a readable {what} (.npz): {err}") from err

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..dynamics import ALPHA, BETA, N_SIM, OMEGA, OMEGA_F, OMEGA_R, SS, STATE_NAMES, STEER, TORQUE, V
 from ..env import UTurnEnv
-from ..files import atomic_path
+from ..files import atomic_path, read_npz
 from ..params import TYRES, Tyre
 from .result import SUCCESS_STATUSES, OCPResult, load_optimum
 
@@ -124,13 +124,7 @@ def _numpy_ops() -> Any:
 def load_env(path: str | os.PathLike) -> EnvOptimum:
     """Read an :class:`EnvOptimum` written by :meth:`EnvOptimum.save`; ValueError on a corrupt or foreign file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no env optimum at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            content = {k: data[k] for k in data.files}
-    except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, ValueError ...
-        raise ValueError(f"{path} is not a readable env optimum (.npz): {err}") from err
+    content = read_npz(path, "env optimum")
     missing = [k for k in ("format", *_FIELDS) if k not in content]
     if missing:
         raise ValueError(f"{path} is not an env optimum: missing {', '.join(missing)}")

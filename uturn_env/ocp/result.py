@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..dynamics import N_STATES, SS, STATE_NAMES
-from ..files import atomic_path
+from ..files import atomic_path, read_npz
 from ..params import TYRES, DriverLimits
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -113,13 +113,7 @@ _LIMIT_FIELDS = ("max_steer", "max_steer_rate", "max_torque_rate", "max_torque",
 def load(path: str | os.PathLike) -> OCPResult:
     """Read an :class:`OCPResult` written by :meth:`OCPResult.save`; ValueError on a corrupt or foreign file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no OCP result at {path}")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            content = {k: data[k] for k in data.files}
-    except Exception as err:  # zipfile.BadZipFile, EOFError, OSError, ValueError ...
-        raise ValueError(f"{path} is not a readable OCP result (.npz): {err}") from err
+    content = read_npz(path, "OCP result")
     missing = [k for k in ("format", "state_names", "limits", *_ARRAY_FIELDS, *_SCALAR_FIELDS) if k not in content]
     if missing:
         raise ValueError(f"{path} is not an OCP result: missing {', '.join(missing)}")
