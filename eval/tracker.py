@@ -43,7 +43,7 @@ from uturn_env.ocp.tracker import (  # noqa: E402
 from uturn_env.robustness import robustness_set  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-#: The issue's targets: nominal gap to the OCP optimum [%] at most, randomised starts finished at least.
+#: The targets of ocp-tracker: nominal gap to the OCP optimum [%] at most, randomised starts finished at least.
 NOMINAL_GAP_TARGET = 0.3
 RANDOM_TARGET = 0.95
 
