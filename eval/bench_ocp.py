@@ -137,6 +137,15 @@ def run_chain(solver: str, **kwargs: Any) -> tuple[float, dict[tuple[int, str], 
     return total, chain
 
 
+def _share_text(runs: list[tuple[float, dict[tuple[int, str], tuple[ocp.OCPResult, float]]]]) -> str:
+    """Median (min-max) share of NLP function evaluations in the solver CPU time of the warm cells of ``runs``."""
+    shares = [result.function_cpu_time / result.solver_cpu_time for _, chain in runs for cell, (result, _) in
+              chain.items() if cell != ocp.CHAIN[0] and result.solver_cpu_time > 0]
+    if not shares:
+        return "(not measured)"
+    return f"{100 * statistics.median(shares):.0f} % (median; {100 * min(shares):.0f}-{100 * max(shares):.0f} %)"
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench_ocp.md")
@@ -189,6 +198,10 @@ def main(argv: list[str] | None = None) -> None:
     head += ["", f"Ratios FATROP / IPOPT (same run): best chain {min(new['totals']) / min(base['totals']):.2f}, "
              f"median warm cell {new['warm_median'] / base['warm_median']:.2f}. FATROP finds the same optima: "
              f"{'yes' if same else 'no'}.", "",
+             "Where a warm IPOPT cell's CPU time goes (IPOPT's own statistics, over the warm cells of all its "
+             f"chains): NLP function evaluations {_share_text(runs['ipopt'])} of the solver's CPU time, the rest "
+             "is IPOPT's linear algebra (MUMPS) and bookkeeping; compiling the NLP functions to C can remove at "
+             "most that share.", "",
              "| cell | T ipopt [s] | T fatrop [s] | ipopt wall [s] | fatrop wall [s] |", "|---|---:|---:|---:|---:|"]
     for cell in ocp.CHAIN:
         (r_i, w_i), (r_f, w_f) = base["best"][1][cell], new["best"][1][cell]

@@ -259,12 +259,13 @@ def to_markdown(results: Sequence[CellResult]) -> str:
     return "\n".join(lines)
 
 
-SUMMARY_DRIVERS = ("sac-es", "sac", "reference", "ocp")
+SUMMARY_DRIVERS = ("sac-es", "sac", "ocp-tracker", "env-optimum", "reference", "ocp")
 
 
 def summary_markdown(results: Sequence[CellResult]) -> list[str]:
     """One line per cell: optimum, paper, and time / gap / random-start finish rate of the shipped ES-fine-tuned and
-    SAC drivers, the reference driver and the open-loop OCP replay (the rows of the same names below)."""
+    SAC drivers, the optimal-control tracker, the env optimum and the reference driver replayed, and the open-loop OCP
+    replay (the rows of the same names below)."""
     lines = ["## Summary", "",
              "Nominal time [s] (gap to the optimum [%]; finished randomised starts; finished runs of the "
              "robustness set) per cell.", "",

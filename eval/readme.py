@@ -60,8 +60,16 @@ def shipped(results: Path = RESULTS) -> str:
     return _section(results / "shipped.md")
 
 
+def bench_ocp(results: Path = RESULTS) -> str:
+    return _section(results / "bench_ocp.md")
+
+
+def tracker(results: Path = RESULTS) -> str:
+    return _section(results / "tracker.md")
+
+
 BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training,
-                                            "shipped": shipped}
+                                            "shipped": shipped, "bench_ocp": bench_ocp, "tracker": tracker}
 
 
 def _pattern(name: str) -> re.Pattern[str]:

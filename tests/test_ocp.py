@@ -64,6 +64,9 @@ def test_solver_reproduces_the_shipped_optima_cold_and_warm() -> None:
         assert result.exit_speed == pytest.approx(shipped.exit_speed, rel=5e-3), cell
         # the same path, not only the same time: the lateral offset along the road within 5 cm
         assert np.max(np.abs(result.state("sn") - np.interp(result.ss, shipped.ss, shipped.state("sn")))) < 0.05
+        # the benchmark's time split: function evaluations are part of the solver's own CPU time (both steps)
+        assert 0 < result.function_cpu_time < result.solver_cpu_time <= result.wall_time + 1e-3, cell
+    assert np.isnan(ocp.load_optimum(4, "awd").solver_cpu_time)  # not saved with a result
 
 
 def test_one_build_serves_every_cell(coarse: ocp.OCPResult) -> None:

@@ -8,6 +8,7 @@ gamma_t on the solution points, and the rates on each mesh interval; it is writt
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from importlib import resources
@@ -61,6 +62,10 @@ class OCPResult:
     limits: DriverLimits = field(default_factory=DriverLimits)
     degree: int = 3
     transcription: str = "radau"
+    #: [s] CPU time of the solver call (this process) and of it in NLP function evaluations (t_proc_nlp_*), for
+    #: the benchmark's "where the time goes"; not saved (nan for a loaded result).
+    solver_cpu_time: float = math.nan
+    function_cpu_time: float = math.nan
 
     def state(self, name: str) -> np.ndarray:
         """One trajectory by name: a MODEL.md state (STATE_NAMES), ``steer`` or ``torque``."""

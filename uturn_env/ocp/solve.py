@@ -149,7 +149,9 @@ def solve(
     x0[nlp.state_index[-1]] = np.clip(x0[nlp.state_index[-1]], lbx[nlp.state_index[-1]], ubx[nlp.state_index[-1]])
 
     # ---- solve
+    cpu_started = _time.process_time()
     solution = nlp.solver(x0=x0, p=parameter_values(model), lbx=lbx, ubx=ubx, lbg=nlp.lbg, ubg=nlp.ubg)
+    solver_cpu = _time.process_time() - cpu_started
     stats = nlp.solver.stats()
     wall = _time.perf_counter() - started
 
@@ -170,7 +172,16 @@ def solve(
         iterations=int(stats.get("iter_count", -1)), wall_time=wall, ss=ss_keep, t=values[:, I_TIME],
         states=states, steer=values[:, I_STEER], torque=values[:, I_TORQUE], mesh=edges,
         steer_rate=u_opt[:, 0], torque_rate=u_opt[:, 1], limits=lim, degree=degree, transcription=transcription,
+        solver_cpu_time=solver_cpu,
+        function_cpu_time=float(sum(v for k, v in stats.items() if k.startswith("t_proc_nlp_"))),
     )
+
+
+def _combined(coarse: OCPResult, fine: OCPResult) -> OCPResult:
+    """The final-mesh result of a two-step solve, with the time of both steps."""
+    return replace(fine, wall_time=fine.wall_time + coarse.wall_time,
+                   solver_cpu_time=fine.solver_cpu_time + coarse.solver_cpu_time,
+                   function_cpu_time=fine.function_cpu_time + coarse.function_cpu_time)
 
 
 def solve_cold(tyre: TyreLike, layout: LayoutLike, *, coarse_mesh: int | float = 30, coarse_degree: int = 2,
@@ -181,8 +192,7 @@ def solve_cold(tyre: TyreLike, layout: LayoutLike, *, coarse_mesh: int | float =
     final = {k: kwargs.pop(k) for k in ("mesh", "degree") if k in kwargs}
     kwargs.pop("warm_start", None)
     coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, **kwargs)
-    fine = solve(tyre, layout, warm_start=coarse, **final, **kwargs)
-    return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
+    return _combined(coarse, solve(tyre, layout, warm_start=coarse, **final, **kwargs))
 
 
 def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coarse_mesh: int | float | None = 30,
@@ -199,9 +209,9 @@ def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coa
     coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, warm_start=warm_start,
                    ipopt_options=coarse_options, **kwargs)
     if not coarse.success:
-        coarse = replace(warm_start, wall_time=coarse.wall_time)  # fall back on the neighbour itself
-    fine = solve(tyre, layout, warm_start=coarse, **final, **kwargs)
-    return replace(fine, wall_time=fine.wall_time + coarse.wall_time)
+        coarse = replace(warm_start, wall_time=coarse.wall_time, solver_cpu_time=coarse.solver_cpu_time,
+                         function_cpu_time=coarse.function_cpu_time)  # fall back on the neighbour itself
+    return _combined(coarse, solve(tyre, layout, warm_start=coarse, **final, **kwargs))
 
 
 #: The order in which :func:`solve_all` solves the 12 cells: surfaces in order of falling grip, AWD -> FWD -> RWD.
