@@ -16,8 +16,9 @@ Built-in sources (``--drivers``):
                    (:class:`uturn_env.ocp.ReplayDriver`)
 ``env-optimum``    the shipped env optimum (``uturn_env/data/env_optima/``): env actions optimised through the env's
                    own step, replayed open loop (:class:`uturn_env.ocp.ActionReplayDriver`)
-``ocp-tracker``    a time-varying LQR around the env optimum, scheduled on the distance along the road
-                   (:mod:`uturn_env.ocp.tracker`)
+``ocp-tracker``    a linear time-varying MPC around the env optimum, scheduled on the distance along the road,
+                   with the road edges and the action bounds as constraints (:mod:`uturn_env.ocp.mpc`; its
+                   unconstrained TV-LQR: :mod:`uturn_env.ocp.tracker`)
 ``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
 ``sac``            the shipped SAC driver of the cell (``agents/models/tyre{T}_{layout}/``, :func:`agents.load`)
 ``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``agents/models/sac-es/``,
@@ -126,10 +127,10 @@ def _env_optimum_driver(tyre: int, layout: str) -> Driver | None:
 
 
 def _tracker_driver(tyre: int, layout: str) -> Driver | None:
-    from uturn_env.ocp.tracker import make_tracker
+    from uturn_env.ocp.mpc import make_mpc
 
     try:
-        return make_tracker(tyre, layout)
+        return make_mpc(tyre, layout)
     except FileNotFoundError:
         return None
 

@@ -1,4 +1,4 @@
-"""ocp-tracker (uturn_env.ocp.tracker): the TV-LQR around the env optimum."""
+"""ocp-tracker: the LTV-MPC (uturn_env.ocp.mpc) and the TV-LQR (uturn_env.ocp.tracker) around the env optimum."""
 
 from __future__ import annotations
 
@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 
 from uturn_env import RANDOM_START, UTurnEnv
-from uturn_env.dynamics import OMEGA_F, OMEGA_R
+from uturn_env.dynamics import OMEGA_F, OMEGA_R, SS
 from uturn_env.evaluation import rollout
 from uturn_env.ocp import CHAIN, ActionReplayDriver, load_env_optimum
 from uturn_env.ocp.env_optimum import EnvOptimum, env_step_functions, wheel_locks
-from uturn_env.ocp.tracker import TUNED, make_tracker, state_from_obs, step_jacobians
+from uturn_env.ocp.mpc import MPCSettings, make_mpc
+from uturn_env.ocp.tracker import TRACKED, TUNED, linearise, make_tracker, state_from_obs, step_jacobians
 
 CELL = (4, "fwd")
 #: A randomised start of CELL (0.48 m right of the centre line, heading -0.03 rad) that the env optimum replayed
@@ -18,9 +19,62 @@ CELL = (4, "fwd")
 PERTURBED_SEED = 1001
 
 
+#: A cell and randomised start (seed 1013: 0.42 m right of the centre line, 0.59 m/s fast) that the TV-LQR leaves the
+#: road from and the MPC, with the road edges as constraints, finishes; not one of the leaderboard's seeds 0-19.
+MPC_CELL, MPC_SEED = (4, "awd"), 1013
+
+
 @pytest.fixture(scope="module")
-def tracker():
-    return make_tracker(*CELL)
+def linear():
+    return linearise(UTurnEnv(*CELL), load_env_optimum(*CELL))
+
+
+@pytest.fixture(scope="module")
+def tracker(linear):
+    return make_tracker(*CELL, linear=linear)
+
+
+@pytest.fixture(scope="module")
+def mpc(linear):
+    return make_mpc(*CELL, linear=linear)
+
+
+def test_mpc_nominal_start_reproduces_the_env_optimum(mpc):
+    """The reference satisfies the MPC's constraints and the deviation is zero: du = 0, the env optimum's time."""
+    reference = load_env_optimum(*CELL)
+    episode = rollout(UTurnEnv(*CELL), mpc, seed=0)
+    assert episode.finished
+    assert abs(episode.time - reference.manoeuvre_time) < 1e-6
+    assert mpc.failures == 0
+
+
+def test_mpc_without_active_constraints_is_the_lqr(linear, tracker):
+    """With the road edges out of reach and the actions inside their bounds, the condensed QP with the Riccati
+    matrix as terminal cost gives the LQR's own action (the finite-horizon problem has the LQR as its solution)."""
+    far = make_mpc(*CELL, linear=linear, settings=MPCSettings(margin=-20.0))
+    rng = np.random.default_rng(0)
+    scale = np.array([20.0, 0.5, 1.0, 70.0, 70.0, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 100.0, 5.0, 1.0, 0.5, 0.3])
+    for k in (50, 60, 85, 95):  # reference actions inside (-0.97, 0.97) over the horizon
+        z = tracker.z_ref[k].copy()
+        dz = 1e-3 * scale * rng.standard_normal(len(z))
+        dz[SS] = 0.0
+        z += dz
+        lqr_action = tracker.action(z)
+        assert np.all(np.abs(lqr_action) < 0.99)
+        assert np.max(np.abs(far.action(z) - lqr_action)) < 1e-6 * max(1.0, float(np.max(np.abs(lqr_action))))
+        assert np.max(np.abs(lqr_action - tracker.a_ref[k])) > 1e-3  # the feedback is really there
+    assert len(TRACKED) == 15
+
+
+def test_mpc_finishes_a_start_the_lqr_leaves_the_road_from():
+    env = UTurnEnv(*MPC_CELL)
+    reference = load_env_optimum(*MPC_CELL)
+    linear = linearise(env, reference)
+    lqr = rollout(env, make_tracker(*MPC_CELL, reference, linear=linear), seed=MPC_SEED,
+                  options=dict(RANDOM_START))
+    mpc = rollout(env, make_mpc(*MPC_CELL, reference, linear=linear), seed=MPC_SEED, options=dict(RANDOM_START))
+    assert lqr.termination == "off_road"
+    assert mpc.finished
 
 
 def test_nominal_start_reproduces_the_env_optimum(tracker):

@@ -217,14 +217,21 @@ def linearise(env: UTurnEnv, reference: EnvOptimum) -> Linearisation:
     return Linearisation(a=a_proj, b=b_proj)
 
 
-def lqr_gains(linear: Linearisation, weights: TrackerWeights) -> np.ndarray:
-    """The gains K_k (n + 1, 2, 15) of the backward Riccati recursion on ``linear`` (the last one repeated)."""
+def state_weights(weights: TrackerWeights) -> tuple[np.ndarray, np.ndarray]:
+    """(q, R): the diagonal of the state weight on the TRACKED deviations in SI units (15) and the action weight."""
     idx = list(TRACKED)
-    q = np.array([weights.state.get(i, 0.0) for i in idx]) / Z_SCALE[idx] ** 2
-    r = np.diag(weights.action)
+    return np.array([weights.state.get(i, 0.0) for i in idx]) / Z_SCALE[idx] ** 2, np.diag(weights.action)
+
+
+def riccati(linear: Linearisation, weights: TrackerWeights) -> tuple[np.ndarray, np.ndarray]:
+    """The backward Riccati recursion on ``linear``: the gains K_k (n + 1, 2, 15, the last one repeated) and the
+    cost-to-go matrices P_k (n + 1, 15, 15; P_n the terminal weight)."""
+    q, r = state_weights(weights)
     n = len(linear.a)
     p = np.diag(q) * weights.terminal_scale
-    gains = np.zeros((n + 1, 2, len(idx)))
+    gains = np.zeros((n + 1, 2, len(q)))
+    costs = np.zeros((n + 1, len(q), len(q)))
+    costs[n] = p
     for k in range(n - 1, -1, -1):
         a_k, b_k = linear.a[k], linear.b[k]
         s = r + b_k.T @ p @ b_k
@@ -233,8 +240,14 @@ def lqr_gains(linear: Linearisation, weights: TrackerWeights) -> np.ndarray:
         a_cl = a_k + b_k @ gain
         p = np.diag(q) + gain.T @ r @ gain + a_cl.T @ p @ a_cl
         p = 0.5 * (p + p.T)
+        costs[k] = p
     gains[n] = gains[n - 1]
-    return gains
+    return gains, costs
+
+
+def lqr_gains(linear: Linearisation, weights: TrackerWeights) -> np.ndarray:
+    """The gains K_k (n + 1, 2, 15) of the backward Riccati recursion on ``linear`` (the last one repeated)."""
+    return riccati(linear, weights)[0]
 
 
 def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
@@ -253,5 +266,5 @@ def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
 
 
 __all__ = ["TRACKED", "TUNED", "TUNING_GRID", "TUNING_SEEDS", "Linearisation", "Tracker", "TrackerWeights",
-           "grid_weights", "linearise", "lqr_gains", "make_tracker", "state_from_obs", "step_jacobians",
-           "tuned_weights"]
+           "grid_weights", "linearise", "lqr_gains", "make_tracker", "riccati", "state_from_obs", "state_weights",
+           "step_jacobians", "tuned_weights"]
