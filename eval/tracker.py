@@ -162,24 +162,36 @@ def markdown(rows: dict[tuple[int, str], dict[str, Any]], load: tuple[float, flo
     return "\n".join(lines) + "\n"
 
 
-def tune(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[float, ...]]:
-    """For each cell the first point of TUNING_GRID with the most finished starts on TUNING_SEEDS."""
+def _grid_search(cells: list[tuple[int, str]], points: Any, make: Any, table: dict[tuple[int, str], Any],
+                 name: str, verbose: bool = False) -> dict[tuple[int, str], Any]:
+    """For each cell the first of ``points`` whose driver ``make(tyre, layout, reference, linear, point)`` finishes
+    the most starts of TUNING_SEEDS; says where the shipped ``table`` (named ``name``) differs."""
     chosen = {}
     for tyre, layout in cells:
         reference = load_env_optimum(tyre, layout)
         env = UTurnEnv(tyre, layout)
         linear = linearise(env, reference)
-        best: tuple[int, tuple[float, ...]] = (-1, ())
-        for point in itertools.product(*TUNING_GRID):
-            tracker = make_tracker(tyre, layout, reference, grid_weights(*point), linear)
-            finished = sum(rollout(env, tracker, seed=seed, options=dict(RANDOM_START)).finished
+        best: tuple[int, Any] = (-1, ())
+        for point in points:
+            driver = make(tyre, layout, reference, linear, point)
+            finished = sum(rollout(env, driver, seed=seed, options=dict(RANDOM_START)).finished
                            for seed in TUNING_SEEDS)
+            if verbose:
+                print(f"  {tyre}-{layout} {point}: {finished}/{len(TUNING_SEEDS)}", flush=True)
             if finished > best[0]:
                 best = (finished, point)
         chosen[(tyre, layout)] = best[1]
-        shipped = "" if TUNED.get((tyre, layout)) == best[1] else f" (TUNED has {TUNED.get((tyre, layout))})"
+        has = table.get((tyre, layout))
+        shipped = "" if has == best[1] else f" ({name} has {has})"
         print(f"{tyre}-{layout}: {best[1]} finishes {best[0]}/{len(TUNING_SEEDS)}{shipped}", flush=True)
     return chosen
+
+
+def tune(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[float, ...]]:
+    """For each cell the first point of TUNING_GRID with the most finished starts on TUNING_SEEDS."""
+    return _grid_search(cells, list(itertools.product(*TUNING_GRID)),
+                        lambda t, lay, ref, lin, point: make_tracker(t, lay, ref, grid_weights(*point), lin),
+                        TUNED, "TUNED")
 
 
 def settings_label(settings: Any) -> str:
@@ -189,24 +201,10 @@ def settings_label(settings: Any) -> str:
 
 def tune_mpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[Any, ...]]:
     """For each cell the first point of MPC_GRID with the most finished starts on TUNING_SEEDS."""
-    chosen = {}
-    for tyre, layout in cells:
-        reference = load_env_optimum(tyre, layout)
-        env = UTurnEnv(tyre, layout)
-        linear = linearise(env, reference)
-        best: tuple[int, tuple[Any, ...]] = (-1, ())
-        for point in MPC_GRID:
-            mpc = make_mpc(tyre, layout, reference, settings=mpc_settings(tyre, layout, point), linear=linear)
-            finished = sum(rollout(env, mpc, seed=seed, options=dict(RANDOM_START)).finished
-                           for seed in TUNING_SEEDS)
-            print(f"  {tyre}-{layout} {point}: {finished}/{len(TUNING_SEEDS)}", flush=True)
-            if finished > best[0]:
-                best = (finished, point)
-        chosen[(tyre, layout)] = best[1]
-        has = TUNED_MPC.get((tyre, layout))
-        shipped = "" if has == best[1] else f" (TUNED_MPC has {has})"
-        print(f"{tyre}-{layout}: {best[1]} finishes {best[0]}/{len(TUNING_SEEDS)}{shipped}", flush=True)
-    return chosen
+    return _grid_search(cells, MPC_GRID,
+                        lambda t, lay, ref, lin, point: make_mpc(t, lay, ref, settings=mpc_settings(t, lay, point),
+                                                                 linear=lin),
+                        TUNED_MPC, "TUNED_MPC", verbose=True)
 
 
 def main(argv: list[str] | None = None) -> None:
