@@ -11,6 +11,12 @@ the floor under a robust driver's nominal gap, not a bound: a feedback driver do
 Each scaled cell is solved by :func:`uturn_env.ocp.solve_warm`
 (straight on the final mesh) from the cell's shipped optimum.
 
+Whether that floor binds is measured too: the shipped default driver of each cell (``agents.load``) drives the
+nominal start on the nominal car and on the cars with D scaled, and its time on each is compared with *that* car's
+optimum. Its **grip response** is (T(D x 0.95) - T(D x 1.05)) / (T*(D x 0.95) - T*(D x 1.05)), T its time and T*
+the optimum: 1 when its time follows the grip as the optimum's does (it drives each car as close to that car's
+limit), 0 when it drives every car the same (what the floor above assumes). With ``--no-drivers`` only the optima.
+
 Reference: for a car whose every force is friction-limited, the optimum scales as 1 / sqrt(D) (a point mass on a
 friction circle: speeds x sqrt(k), times / sqrt(k)), +2.60 % at D x 0.95; power limits and the fixed start speed
 make the car less sensitive than that.
@@ -60,6 +66,37 @@ def grip_rows(cells: list[tuple[int, str]], scales: tuple[float, ...] = SCALES, 
     return rows
 
 
+def grip_response(times: dict[str, float], optima: dict[str, float], low: str = "0.95", high: str = "1.05") -> float:
+    """How much of the optimum's change with the grip a driver's time follows (module docstring); nan when the
+    driver did not finish on one of the two cars."""
+    spread = optima[low] - optima[high]
+    return (times[low] - times[high]) / spread if spread else math.nan
+
+
+def driver_row(tyre: int, layout: str, row: dict, driver: object = None) -> dict:
+    """The default driver (or ``driver``) from the nominal start on the nominal car and on each scaled car of
+    ``row`` (a :func:`grip_rows` row): time, termination, gap to that car's optimum [%], and its grip response."""
+    from uturn_env import UTurnEnv
+    from uturn_env.evaluation import rollout
+    from uturn_env.params import Perturbation
+
+    if driver is None:
+        import agents
+
+        driver = agents.load(tyre, layout)
+    optima = {"1": row["time"], **{k: v["time"] for k, v in row["scaled"].items()}}
+    runs = {}
+    for key, optimum in optima.items():
+        env = UTurnEnv(layout=layout, **Perturbation(f"D x {key}", friction_scale=float(key)).env_kwargs(tyre))
+        episode = rollout(env, driver, seed=None)
+        finished = episode.finished
+        runs[key] = {"time": episode.time if finished else None, "termination": episode.termination,
+                     "gap_pct": 100 * (episode.time / optimum - 1) if finished else None}
+    times = {k: math.nan if v["time"] is None else v["time"] for k, v in runs.items()}
+    response = grip_response(times, optima) if {"0.95", "1.05"} <= set(runs) else math.nan
+    return {"runs": runs, "response": None if math.isnan(response) else response}
+
+
 def to_markdown(rows: list[dict], scales: tuple[float, ...]) -> str:
     head = ["# The price of not knowing the grip", "",
             "Written by `python -m eval.grip` (see its docstring). The optimum of each cell with the tyre friction D "
@@ -74,6 +111,22 @@ def to_markdown(rows: list[dict], scales: tuple[float, ...]) -> str:
         cells = " | ".join(f"{r['scaled'][f'{s:g}']['time']:.3f} | {r['scaled'][f'{s:g}']['gap_pct']:+.2f}"
                            for s in scales)
         lines.append(f"| {r['tyre']}-{r['layout']} | {r['time']:.3f} | {cells} |")
+    drivers = [r for r in rows if r.get("driver")]
+    if drivers:
+        keys = ["1", *(f"{s:g}" for s in scales)]
+        lines += ["", "## Does the shipped driver follow the grip?", "",
+                  "The default driver (`agents.load`) from the nominal start on each car; gap to that car's own "
+                  "optimum. Grip response: the change of its time between D x 0.95 and D x 1.05 over the optimum's "
+                  "(1: it follows the grip as the optimum does; 0: it drives every car the same).", "",
+                  "| cell | " + " | ".join(f"time D x {k} [s] (gap [%])" for k in keys) + " | grip response |",
+                  "|---|" + "---:|" * (len(keys) + 1)]
+        for r in drivers:
+            runs = r["driver"]["runs"]
+            parts = [f"{runs[k]['time']:.3f} ({runs[k]['gap_pct']:+.2f})" if runs[k]["termination"] == "finished"
+                     else f"DNF ({runs[k]['termination']})" for k in keys]
+            response = r["driver"]["response"]
+            lines.append(f"| {r['tyre']}-{r['layout']} | " + " | ".join(parts)
+                         + f" | {'-' if response is None else f'{response:.2f}'} |")
     return "\n".join(head + lines) + "\n"
 
 
@@ -82,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--cells", default="all", help="cells, e.g. 4-awd,1-fwd or all (default)")
     p.add_argument("--scales", default=",".join(f"{s:g}" for s in SCALES), help="friction scales (default 0.95,1.05)")
     p.add_argument("--out", type=Path, default=RESULTS, help="where grip.{md,json} go (default results/)")
+    p.add_argument("--no-drivers", action="store_true", help="only the optima, not the shipped drivers' runs")
     args = p.parse_args(argv)
     try:
         scales = tuple(float(s) for s in args.scales.split(","))
@@ -90,6 +144,10 @@ def main(argv: list[str] | None = None) -> None:
     if not all(math.isfinite(s) and s > 0 for s in scales):
         p.error(f"--scales must be numbers > 0, got {args.scales!r}")
     rows = grip_rows(parse_cells(args.cells), scales)
+    if not args.no_drivers:
+        for row in rows:
+            row["driver"] = driver_row(row["tyre"], row["layout"], row)
+            print(f"tyre {row['tyre']} {row['layout']}: default driver grip response {row['driver']['response']}")
     write_atomic(args.out / "grip.json", json.dumps(rows, indent=2))
     write_atomic(args.out / "grip.md", to_markdown(rows, scales))
     print(f"wrote {args.out / 'grip.md'}")

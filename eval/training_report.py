@@ -80,6 +80,12 @@ def _minutes(stage: dict[str, Any] | None) -> str:
     return "-" if seconds is None else f"{seconds / 60.0:.1f}"
 
 
+def _scaled_gap(run: dict[str, Any] | None) -> str:
+    if not run:
+        return "-"
+    return f"{run['gap_pct']:+.2f}" if run["termination"] == "finished" else f"DNF ({run['termination']})"
+
+
 def shipped(out: Path, results: Path | None = None) -> str:
     """``<out>/shipped.md``: the default driver of every cell -- who made it (the one command, or the earlier
     hand-made chain), its nominal gap and CPU time from its ``meta.json``, its finish rates from the leaderboard
@@ -103,9 +109,12 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "(`python -m eval.leaderboard`: nominal gap, finish rates) and "
              "`results/grip.json` (`python -m eval.grip`). Gap: nominal start, against the cell's optimum. Grip "
              "price: the optimum with the tyre friction D x 0.95 against the cell's, what a robust driver that does "
-             "not adapt to the grip gives up on the nominal model.", "",
-             "| cell | made by | nominal gap [%] | CPU-min | random starts | robustness set | grip price [%] |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+             "not adapt to the grip would give up on the nominal model. Gap on D x 0.95 / 1.05: the same driver from "
+             "the nominal start on the cars with 5 % less / more grip, against that car's own optimum (a driver "
+             "that follows the grip keeps about its nominal gap there).", "",
+             "| cell | made by | nominal gap [%] | CPU-min | random starts | robustness set | grip price [%] | "
+             "gap on D x 0.95 / 1.05 [%] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for tyre, layout in CELLS:
         meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
         made = f"`{meta['command']}`" if meta.get("from_scratch") else "hand-made chain (legacy)"
@@ -115,8 +124,10 @@ def shipped(out: Path, results: Path | None = None) -> str:
         random = f"{round(20 * row['random_finish_rate'])}/20" if row else "-"
         robust = f"{round(50 * row['robust_finish_rate'])}/50" if row else "-"
         price = grip.get((tyre, layout), {}).get("scaled", {}).get("0.95", {}).get("gap_pct")
+        runs = (grip.get((tyre, layout), {}).get("driver") or {}).get("runs", {})
+        scaled = " / ".join(_scaled_gap(runs.get(k)) for k in ("0.95", "1.05")) if runs else "-"
         lines.append(f"| {tyre}-{layout} | {made} | {'-' if gap is None else f'{gap:+.2f}'} | {cpu} | {random} | "
-                     f"{robust} | {'-' if price is None else f'{price:+.2f}'} |")
+                     f"{robust} | {'-' if price is None else f'{price:+.2f}'} | {scaled} |")
     text = "\n".join(lines) + "\n"
     write_atomic(out / "shipped.md", text)
     return text

@@ -12,12 +12,16 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
     other = {**row, "driver": "sac", "gap_ocp_pct": 9.0}  # another driver's row must not be used
     (tmp_path / "leaderboard.json").write_text(json.dumps({"rows": [row, other]}))
     (tmp_path / "grip.json").write_text(json.dumps([{"tyre": 3, "layout": "fwd", "time": 7.0,
-                                                     "scaled": {"0.95": {"time": 7.1, "gap_pct": 1.43}}}]))
+                                                     "scaled": {"0.95": {"time": 7.1, "gap_pct": 1.43}},
+                                                     "driver": {"runs": {
+                                                         "0.95": {"termination": "finished", "gap_pct": 2.5},
+                                                         "1.05": {"termination": "off_road", "gap_pct": None}}}}]))
     text = shipped(tmp_path, tmp_path)
     line = next(x for x in text.splitlines() if x.startswith("| 3-fwd |"))
     meta = json.loads((agents.model_folder(3, "fwd") / "meta.json").read_text())
     made = f"`{meta['command']}`" if meta.get("from_scratch") else "hand-made chain (legacy)"
-    assert line.startswith(f"| 3-fwd | {made} | +1.23 |") and line.endswith("| 19/20 | 45/50 | +1.43 |"), line
+    assert line.startswith(f"| 3-fwd | {made} | +1.23 |"), line
+    assert line.endswith("| 19/20 | 45/50 | +1.43 | +2.50 / DNF (off_road) |"), line
     assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
     # a cell without leaderboard or grip results says so instead of inventing a number
-    assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith("| - | - | - |")
+    assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith("| - | - | - | - |")
