@@ -34,6 +34,10 @@ class TrainConfig:
     layout: str = "awd"
     seed: int = 0
     timesteps: int = 80000  # environment steps (summed over n_envs)
+    # the pipeline's SAC stage trains on past ``timesteps``, ``extend_steps`` at a time, while its kept actor does not
+    # finish every evaluation run, up to ``max_timesteps`` (agents.pipeline)
+    max_timesteps: int = 160000
+    extend_steps: int = 20000
     n_envs: int = 4  # parallel cars of the batched env feeding one replay buffer
     learning_rate: float = 7e-4
     buffer_size: int = 300000
@@ -112,9 +116,11 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
         raise ValueError(f"unknown hyperparameter(s) {unknown} in {path} or the command line; known: {sorted(known)}")
     config = TrainConfig(**merged)
     for name in ("timesteps", "n_envs", "batch_size", "buffer_size", "eval_freq", "checkpoint_freq", "threads",
-                 "n_steps"):
+                 "n_steps", "extend_steps"):
         if int(getattr(config, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
+    if int(config.max_timesteps) < int(config.timesteps):
+        raise ValueError(f"max_timesteps must be >= timesteps ({config.timesteps}), got {config.max_timesteps!r}")
     if int(config.demo_episodes) < 0 or int(config.bc_steps) < 0:
         raise ValueError(f"demo_episodes and bc_steps must be >= 0, got {config.demo_episodes!r}, "
                          f"{config.bc_steps!r}")

@@ -4,7 +4,11 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
 
 1. ``sac/``: SAC (stable-baselines3) from random weights on the batched env (:func:`agents.training.train`,
    hyperparameters in ``agents/sac.toml``). It learns to drive the U-turn at all; its actors settle 10-50 % above
-   the optimum. Its best evaluated actor is the SAC-stage driver (variant ``sac``).
+   the optimum. Its best evaluated actor is the SAC-stage driver (variant ``sac``). ES cannot start from an actor
+   that never finishes (every candidate crashes, the fitness barely ranks them), so while the kept actor does not
+   finish every evaluation run at the end of the budget (``timesteps``), SAC trains on, ``extend_steps`` at a time,
+   up to ``max_timesteps`` (measured: dirt RWD seed 2 had not finished once after 80k steps, and its ES then stayed
+   at 0 % finished).
 2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
    fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
    from :data:`agents.finetune.TRAINING_ENVELOPE`. Its kept actor is the default driver (variant ``sac-es``).
@@ -22,7 +26,7 @@ import platform
 import shutil
 import subprocess
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -98,19 +102,31 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
     if "sac" in stages:
         folder = run_dir / "sac"
         done = state["stages"].get("sac")
-        if done and done.get("env_steps", 0) >= sac.timesteps:
+        if sac_stage_done(done, sac):
             log(f"stage sac: already done ({done['env_steps']} steps, {format_result(done['best'])})")
         else:
-            started = time.time()
             again = resume and (folder / "checkpoints" / "model.zip").exists()
             if resume and not again and folder.exists():
                 shutil.rmtree(folder)  # killed before its first checkpoint: nothing to keep
-            log(f"stage sac: {'resuming' if again else 'training'} SAC for {sac.timesteps} steps -> {folder}")
-            summary = train(sac, folder, resume=again, progress_bar=progress)
             previous_wall = (done or {}).get("wall_seconds", 0.0) if again else 0.0
-            state["stages"]["sac"] = {**summary, "wall_seconds": round(previous_wall + time.time() - started, 1),
-                                      "config": asdict(sac)}
-            write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
+            if state["stages"].pop("es", None) is not None or (run_dir / "es").exists():
+                shutil.rmtree(run_dir / "es", ignore_errors=True)  # it fine-tuned an earlier SAC actor
+                log("stage sac: the SAC stage goes on, so the ES stage that started from its earlier actor is redone")
+            target = sac.timesteps
+            while done and again and target < min(done.get("env_steps", 0), sac.max_timesteps):
+                target = min(target + sac.extend_steps, sac.max_timesteps)  # a killed extension goes on
+            while True:
+                started = time.time()
+                log(f"stage sac: {'resuming' if again else 'training'} SAC for {target} steps -> {folder}")
+                summary = train(replace(sac, timesteps=target), folder, resume=again, progress_bar=progress)
+                previous_wall += time.time() - started
+                state["stages"]["sac"] = done = {**summary, "wall_seconds": round(previous_wall, 1),
+                                                 "config": asdict(sac)}
+                write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
+                if sac_stage_done(done, sac):
+                    break
+                target, again = min(target + sac.extend_steps, sac.max_timesteps), True
+                log(f"stage sac: the kept actor does not finish every evaluation run; training on to {target} steps")
             log(f"stage sac: kept {format_result(summary['best'] or summary['final'])}")
         source = str(folder / "best")
 
@@ -140,6 +156,16 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
             log(f"stage es: kept {format_result(best)} (iteration {best.get('iteration')})")
         _write_driver(run_dir, state, sac)
     return state
+
+
+def sac_stage_done(done: dict[str, Any] | None, sac: TrainConfig) -> bool:
+    """Whether the SAC stage is over: its budget reached and its kept actor finishing every evaluation run, or its
+    extended budget ``max_timesteps`` reached (a run whose SAC actor never finishes goes on to ES regardless)."""
+    if not done:
+        return False
+    steps = done.get("env_steps", 0)
+    best = done.get("best") or {}
+    return steps >= sac.max_timesteps or (steps >= sac.timesteps and best.get("finish_rate", 0.0) >= 1.0)
 
 
 def _es_stats(folder: Path) -> dict[str, Any]:

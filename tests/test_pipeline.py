@@ -14,7 +14,7 @@ from uturn_env.evaluation import rollout
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_SAC = ["--timesteps", "400", "--learning-starts", "100", "--eval-freq", "200", "--checkpoint-freq", "200",
-            "--eval-starts", "1"]
+            "--eval-starts", "1", "--max-timesteps", "400"]  # no extension: a tiny actor never finishes
 TINY_ES = ["--es-iterations", "2", "--es-eval-every", "1", "--es-eval-starts", "2", "--es-model-pool", "2",
            "--es-population", "4", "--es-starts", "3"]
 
@@ -68,7 +68,7 @@ def test_resume_continues_the_stage_it_reached(tmp_path):
     assert not (out / "es").exists() and not (out / "driver").exists()
     # like a kill after the SAC checkpoint: a larger budget continues SAC, then runs ES
     longer = [*TINY_SAC]
-    longer[1] = "600"
+    longer[1] = longer[-1] = "600"
     resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming" in resumed.stdout and "at 400 steps" in resumed.stdout
@@ -81,6 +81,41 @@ def test_resume_continues_the_stage_it_reached(tmp_path):
     rows = (out / "es" / "es.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
     assert json.loads((out / "driver" / "meta.json").read_text())["stages"]["es"]["iterations"] == 3
+
+
+def test_sac_stage_trains_on_while_its_actor_does_not_finish(tmp_path):
+    # 200 steps: the actor never finishes, so SAC goes on 200 steps at a time up to max_timesteps, then ES runs
+    out = tmp_path / "run"
+    args = ["--tyre", "1", "--layout", "awd", "--out", str(out), *TINY_SAC[2:-2], "--timesteps", "200",
+            "--max-timesteps", "600", "--extend-steps", "200", *TINY_ES]
+    done = train(*args)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("training on to") == 2, done.stdout
+    state = json.loads((out / "pipeline.json").read_text())
+    assert state["stages"]["sac"]["env_steps"] == 600 and state["stages"]["es"]["iterations"] == 2
+    assert state["stages"]["sac"]["best"]["finish_rate"] < 1.0
+    again = train(*args, "--resume")
+    assert again.returncode == 0 and "stage sac: already done" in again.stdout, again.stdout
+    # a larger cap on a finished run: SAC goes on, and the ES stage of the earlier actor is redone from the new one
+    more = train(*[a if a != "600" else "800" for a in args], "--resume")
+    assert more.returncode == 0, more.stderr[-3000:]
+    assert "is redone" in more.stdout and "resuming" in more.stdout, more.stdout
+    state = json.loads((out / "pipeline.json").read_text())
+    assert state["stages"]["sac"]["env_steps"] == 800 and state["stages"]["es"]["iterations"] == 2
+    assert state["stages"]["es"]["source"].endswith("sac/best")
+
+
+def test_sac_stage_done_rule():
+    from agents.config import TrainConfig
+    from agents.pipeline import sac_stage_done
+
+    sac = TrainConfig(timesteps=80000, max_timesteps=160000)
+    finishing, crashing = {"finish_rate": 1.0}, {"finish_rate": 0.8}
+    assert sac_stage_done({"env_steps": 80000, "best": finishing}, sac)
+    assert not sac_stage_done({"env_steps": 80000, "best": crashing}, sac)
+    assert not sac_stage_done({"env_steps": 60000, "best": finishing}, sac)
+    assert sac_stage_done({"env_steps": 160000, "best": crashing}, sac)
+    assert not sac_stage_done(None, sac) and not sac_stage_done({"env_steps": 90000, "best": None}, sac)
 
 
 def test_sac_budget_already_reached_is_reported_not_a_crash(tiny_run, capsys):
