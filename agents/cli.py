@@ -25,7 +25,9 @@ FIXED = {"tyre", "layout"}  # own flags with help text
 ES_SKIP = {"envelope"}  # not a command-line value
 
 
-def _flag_type(default: Any) -> dict[str, Any]:
+def _flag_type(default: Any, annotation: Any = None) -> dict[str, Any]:
+    if default is None and str(annotation).startswith("int"):  # an optional integer (e.g. max_timesteps)
+        return {"type": int}
     if isinstance(default, bool):
         return {"action": argparse.BooleanOptionalAction}
     if isinstance(default, int):
@@ -72,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
             cells = overridden.get(f.name)
             where = f"; agents/sac.toml: {', '.join(cells)}" if cells else ""
             sac.add_argument(f"--{f.name.replace('_', '-')}", dest=f"sac_{f.name}", default=None,
-                             help=f"(default {_default(f)!r}{where})", **_flag_type(_default(f)))
+                             help=f"(default {_default(f)!r}{where})", **_flag_type(_default(f), f.type))
     es = p.add_argument_group("ES stage (agents.finetune.ESConfig)")
     for f in fields(ESConfig):
         if f.name not in ES_SKIP:

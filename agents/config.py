@@ -35,8 +35,8 @@ class TrainConfig:
     seed: int = 0
     timesteps: int = 80000  # environment steps (summed over n_envs)
     # the pipeline's SAC stage trains on past ``timesteps``, ``extend_steps`` at a time, while its kept actor does not
-    # finish every evaluation run, up to ``max_timesteps`` (agents.pipeline)
-    max_timesteps: int = 160000
+    # finish every evaluation run, up to ``max_timesteps`` (None: twice ``timesteps``; agents.pipeline)
+    max_timesteps: int | None = None
     extend_steps: int = 20000
     n_envs: int = 4  # parallel cars of the batched env feeding one replay buffer
     learning_rate: float = 7e-4
@@ -79,6 +79,11 @@ class TrainConfig:
         return "sac-demo" if self.demo_episodes else "sac"
 
     @property
+    def timestep_cap(self) -> int:
+        """The most env steps the pipeline's SAC stage runs: ``max_timesteps``, by default twice ``timesteps``."""
+        return int(self.max_timesteps) if self.max_timesteps is not None else 2 * int(self.timesteps)
+
+    @property
     def cell(self) -> str:
         return f"{self.tyre}-{self.layout}"
 
@@ -119,7 +124,7 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
                  "n_steps", "extend_steps"):
         if int(getattr(config, name)) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(config, name)!r}")
-    if int(config.max_timesteps) < int(config.timesteps):
+    if config.max_timesteps is not None and int(config.max_timesteps) < int(config.timesteps):
         raise ValueError(f"max_timesteps must be >= timesteps ({config.timesteps}), got {config.max_timesteps!r}")
     if int(config.demo_episodes) < 0 or int(config.bc_steps) < 0:
         raise ValueError(f"demo_episodes and bc_steps must be >= 0, got {config.demo_episodes!r}, "

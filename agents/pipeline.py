@@ -7,8 +7,8 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    the optimum. Its best evaluated actor is the SAC-stage driver (variant ``sac``). ES cannot start from an actor
    that never finishes (every candidate crashes, the fitness barely ranks them), so while the kept actor does not
    finish every evaluation run at the end of the budget (``timesteps``), SAC trains on, ``extend_steps`` at a time,
-   up to ``max_timesteps`` (measured: dirt RWD seed 2 had not finished once after 80k steps, and its ES then stayed
-   at 0 % finished).
+   up to ``max_timesteps`` (twice ``timesteps`` by default). Measured: dirt RWD seed 2 had not finished once after
+   80k steps, and its ES then stayed at 0 % finished.
 2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
    fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
    from :data:`agents.finetune.TRAINING_ENVELOPE`. Its kept actor is the default driver (variant ``sac-es``).
@@ -113,8 +113,8 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
                 shutil.rmtree(run_dir / "es", ignore_errors=True)  # it fine-tuned an earlier SAC actor
                 log("stage sac: the SAC stage goes on, so the ES stage that started from its earlier actor is redone")
             target = sac.timesteps
-            while done and again and target < min(done.get("env_steps", 0), sac.max_timesteps):
-                target = min(target + sac.extend_steps, sac.max_timesteps)  # a killed extension goes on
+            while done and again and target < min(done.get("env_steps", 0), sac.timestep_cap):
+                target = min(target + sac.extend_steps, sac.timestep_cap)  # a killed extension goes on
             while True:
                 started = time.time()
                 log(f"stage sac: {'resuming' if again else 'training'} SAC for {target} steps -> {folder}")
@@ -125,7 +125,7 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
                 write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
                 if sac_stage_done(done, sac):
                     break
-                target, again = min(target + sac.extend_steps, sac.max_timesteps), True
+                target, again = min(target + sac.extend_steps, sac.timestep_cap), True
                 log(f"stage sac: the kept actor does not finish every evaluation run; training on to {target} steps")
             log(f"stage sac: kept {format_result(summary['best'] or summary['final'])}")
         source = str(folder / "best")
@@ -160,12 +160,12 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
 
 def sac_stage_done(done: dict[str, Any] | None, sac: TrainConfig) -> bool:
     """Whether the SAC stage is over: its budget reached and its kept actor finishing every evaluation run, or its
-    extended budget ``max_timesteps`` reached (a run whose SAC actor never finishes goes on to ES regardless)."""
+    extended budget (``TrainConfig.timestep_cap``) reached (an actor that never finishes goes on to ES regardless)."""
     if not done:
         return False
     steps = done.get("env_steps", 0)
     best = done.get("best") or {}
-    return steps >= sac.max_timesteps or (steps >= sac.timesteps and best.get("finish_rate", 0.0) >= 1.0)
+    return steps >= sac.timestep_cap or (steps >= sac.timesteps and best.get("finish_rate", 0.0) >= 1.0)
 
 
 def _es_stats(folder: Path) -> dict[str, Any]:

@@ -25,8 +25,8 @@ def run_train(*args):
 def test_sac_stage_smoke_resume_and_transfer(tmp_path):
     out = tmp_path / "run"
     common = ["--tyre", "2", "--layout", "rwd", "--out", str(out), "--no-progress", "--eval-freq", "150",
-              "--checkpoint-freq", "150", "--stage", "sac"]
-    first = run_train(*common, "--timesteps", "300")
+              "--checkpoint-freq", "150", "--stage", "sac", "--max-timesteps", "500"]
+    first = run_train(*common, "--timesteps", "300", "--max-timesteps", "300")
     assert first.returncode == 0, first.stderr[-2000:]
     sac = out / "sac"
     state = json.loads((sac / "checkpoints" / "state.json").read_text())
@@ -45,7 +45,7 @@ def test_sac_stage_smoke_resume_and_transfer(tmp_path):
     # transfer: a new cell starts from this run's weights (no gradient step before learning_starts)
     other = tmp_path / "transfer"
     moved = run_train("--tyre", "3", "--layout", "rwd", "--out", str(other), "--no-progress", "--timesteps", "20",
-                      "--stage", "sac", "--init-from", str(sac / "checkpoints" / "model.zip"))
+                      "--max-timesteps", "20", "--stage", "sac", "--init-from", str(sac / "checkpoints" / "model.zip"))
     assert moved.returncode == 0, moved.stderr[-2000:]
     import torch
 

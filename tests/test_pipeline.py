@@ -116,6 +116,7 @@ def test_sac_stage_done_rule():
     assert not sac_stage_done({"env_steps": 60000, "best": finishing}, sac)
     assert sac_stage_done({"env_steps": 160000, "best": crashing}, sac)
     assert not sac_stage_done(None, sac) and not sac_stage_done({"env_steps": 90000, "best": None}, sac)
+    assert TrainConfig(timesteps=80000).timestep_cap == 160000  # twice the budget unless max_timesteps says
 
 
 def test_sac_budget_already_reached_is_reported_not_a_crash(tiny_run, capsys):

@@ -14,8 +14,9 @@ from agents.pipeline import run_name
 from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ("--timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 --eval-starts 1 "
-        "--es-iterations 1 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 --es-starts 2")
+TINY = ("--timesteps 300 --max-timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 "
+        "--eval-starts 1 --es-iterations 1 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 "
+        "--es-starts 2")
 
 
 def sweep(tmp_path, *extra):
