@@ -30,6 +30,7 @@ import math
 import os
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -73,7 +74,7 @@ def grip_response(times: dict[str, float], optima: dict[str, float], low: str = 
     return (times[low] - times[high]) / spread if spread else math.nan
 
 
-def driver_row(tyre: int, layout: str, row: dict, driver: object = None) -> dict:
+def driver_row(tyre: int, layout: str, row: dict, driver: Any = None) -> dict:
     """The default driver (or ``driver``) from the nominal start on the nominal car and on each scaled car of
     ``row`` (a :func:`grip_rows` row): time, termination, gap to that car's optimum [%], and its grip response."""
     from uturn_env import UTurnEnv
@@ -85,14 +86,15 @@ def driver_row(tyre: int, layout: str, row: dict, driver: object = None) -> dict
 
         driver = agents.load(tyre, layout)
     optima = {"1": row["time"], **{k: v["time"] for k, v in row["scaled"].items()}}
-    runs = {}
+    runs: dict[str, dict[str, Any]] = {}
+    times: dict[str, float] = {}
     for key, optimum in optima.items():
         env = UTurnEnv(layout=layout, **Perturbation(f"D x {key}", friction_scale=float(key)).env_kwargs(tyre))
         episode = rollout(env, driver, seed=None)
         finished = episode.finished
         runs[key] = {"time": episode.time if finished else None, "termination": episode.termination,
                      "gap_pct": 100 * (episode.time / optimum - 1) if finished else None}
-    times = {k: math.nan if v["time"] is None else v["time"] for k, v in runs.items()}
+        times[key] = episode.time if finished else math.nan
     response = grip_response(times, optima) if {"0.95", "1.05"} <= set(runs) else math.nan
     return {"runs": runs, "response": None if math.isnan(response) else response}
 

@@ -155,26 +155,37 @@ def bootstrap_ci(values: Sequence[float], statistic: Any = np.median, reps: int 
     data = np.asarray(values, dtype=float)
     rng = np.random.default_rng(seed)
     stats = statistic(data[rng.integers(0, len(data), (reps, len(data)))], axis=1)
+    if np.isinf(stats).any():  # no interpolation towards a DNF's infinite gap
+        return float(np.percentile(stats, 2.5, method="nearest")), float(np.percentile(stats, 97.5, method="nearest"))
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
+def ranked_gap(row: dict[str, Any]) -> float:
+    """The gap a run is ranked by: its gap, or +inf for a run that did not finish (worse than every finished run;
+    dropping it would flatter the recipe)."""
+    return float(row["gap_pct"]) if math.isfinite(row["gap_pct"]) else math.inf
+
+
 def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float, float, float] | None:
-    """IQM of the gaps across cells and seeds and its 95 % stratified bootstrap CI (rliable); needs the same
-    number of finished seeds in every cell (the smallest count is used)."""
+    """IQM of the gaps across cells and seeds and its 95 % stratified bootstrap CI (rliable); a run that did not
+    finish counts as an infinite gap (:func:`ranked_gap`: it lands in the trimmed top quarter, or makes the IQM
+    infinite). Needs the same number of seeds in every cell (the smallest count is used)."""
     from rliable import library as rly
     from rliable import metrics
 
     by_cell: dict[tuple[int, str], list[float]] = {}
     for r in rows:
-        if math.isfinite(r["gap_pct"]):
-            by_cell.setdefault((r["tyre"], r["layout"]), []).append(r["gap_pct"])
+        by_cell.setdefault((r["tyre"], r["layout"]), []).append(ranked_gap(r))
     if not by_cell:
         return None
     n = min(len(v) for v in by_cell.values())
     scores = np.array([v[:n] for v in by_cell.values()]).T  # (runs, tasks)
-    point, interval = rly.get_interval_estimates({"gap": scores}, lambda x: np.array([metrics.aggregate_iqm(x)]),
-                                                 reps=reps)
-    return float(point["gap"][0]), float(interval["gap"][0, 0]), float(interval["gap"][1, 0])
+    with np.errstate(invalid="ignore"):  # replicates with an infinite IQM: their percentiles interpolate inf - inf
+        point, interval = rly.get_interval_estimates({"gap": scores},
+                                                     lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+    bounds = [float(b) for b in interval["gap"][:, 0]]
+    low, high = (math.inf if math.isnan(b) else b for b in bounds)  # nan only from inf - inf: the bound is infinite
+    return float(point["gap"][0]), low, high
 
 
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
@@ -183,26 +194,26 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
              "(each made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray task of the "
              "sweep or run directly). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
              "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
-             "the median (10 000 resamples).", "",
+             "the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): worse than "
+             "every finished run, never dropped.", "",
              "| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     cells = sorted({(r["tyre"], r["layout"]) for r in rows})
     for tyre, layout in cells:
         mine = [r for r in rows if (r["tyre"], r["layout"]) == (tyre, layout)]
-        gaps = [r["gap_pct"] for r in mine if math.isfinite(r["gap_pct"])]
+        gaps = [ranked_gap(r) for r in mine]
         seeds = ", ".join(str(r["seed"]) for r in mine)
         robust = f"{100 * np.mean([r['robust_finish_rate'] for r in mine]):.0f} %"
         cpu = f"{np.median([r['cpu_seconds'] for r in mine]) / 60:.1f}"
-        if gaps:
-            lo, hi = bootstrap_ci(gaps)
-            lines.append(f"| {tyre}-{layout} | {seeds} | {np.median(gaps):+.2f} | {min(gaps):+.2f} / {max(gaps):+.2f}"
-                         f" | [{lo:+.2f}, {hi:+.2f}] | {robust} | {cpu} |")
-        else:
-            lines.append(f"| {tyre}-{layout} | {seeds} | DNF | - | - | {robust} | {cpu} |")
+        lo, hi = bootstrap_ci(gaps)
+        lines.append(f"| {tyre}-{layout} | {seeds} | {_gap(float(np.median(gaps)))} | {_gap(min(gaps))} / "
+                     f"{_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
     iqm = iqm_with_ci(rows)
     if iqm is not None:
-        lines += ["", f"Across cells: IQM of the gap {iqm[0]:+.2f} % (95 % stratified bootstrap CI "
-                      f"[{iqm[1]:+.2f}, {iqm[2]:+.2f}] %, rliable), {len(rows)} runs in {len(cells)} cells."]
+        dnf = sum(not math.isfinite(r["gap_pct"]) for r in rows)
+        lines += ["", f"Across cells: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI "
+                      f"[{_gap(iqm[1])}, {_gap(iqm[2])}] %, rliable), {len(rows)} runs in {len(cells)} cells"
+                      + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
     lines += ["", "| cell | seed | gap [%] | robustness set | CPU-min | wall-min | run |",
               "|---|---:|---:|---:|---:|---:|---|"]
     for r in rows:
@@ -210,6 +221,10 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
         lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {gap} | {100 * r['robust_finish_rate']:.0f} % | "
                      f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | {r['run']} |")
     return "\n".join(lines) + "\n"
+
+
+def _gap(value: float) -> str:
+    return f"{value:+.2f}" if math.isfinite(value) else "DNF"
 
 
 def write_tables(rows: Sequence[dict[str, Any]], out: Path) -> None:

@@ -72,6 +72,12 @@ def test_bootstrap_and_iqm_against_closed_forms():
     assert point == pytest.approx(4.5) and low <= point <= high
     dnf = [{**rows[0], "gap_pct": math.nan, "finished": False}]  # a cell whose only run did not finish
     assert "| 1-awd | 0 | DNF |" in to_markdown(dnf)
+    # a run that did not finish is the worst run of its cell, not dropped: median of (1, 3, DNF) is 3, not 2
+    cell = [{**rows[0], "seed": k, "gap_pct": v} for k, v in enumerate((1.0, 3.0, math.nan))]
+    assert "| 1-awd | 0, 1, 2 | +3.00 | +1.00 / DNF |" in to_markdown(cell)
+    # and it stays in the IQM: 1..8 with the 8 not finished has the same middle half -> 4.5 (dropping it: 3.5)
+    failed = [{**r, "gap_pct": math.nan} if r["gap_pct"] == 8.0 else r for r in rows]
+    assert iqm_with_ci(failed, reps=200)[0] == pytest.approx(4.5)
 
 
 def test_run_order_started_runs_first_then_seed_by_seed(tmp_path):
