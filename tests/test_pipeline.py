@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import agents
@@ -50,6 +51,24 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     driver = agents.SACDriver(out / "driver")
     episode = rollout(UTurnEnv(2, "fwd"), driver, seed=0)
     assert episode.termination == driver.meta["termination"]  # result.json is the driver's own nominal run
+
+
+def test_the_command_is_deterministic(tiny_run, tmp_path):
+    # the same command in another folder makes the same driver, weight for weight (what lets a fresh clone re-make
+    # the shipped drivers exactly)
+    import torch
+
+    out, _ = tiny_run
+    again = tmp_path / "again"
+    done = train("--tyre", "2", "--layout", "fwd", "--out", str(again), *TINY_SAC, *TINY_ES)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for stage in ("sac/best", "driver"):
+        first = torch.load(out / stage / "policy.pt", weights_only=True)
+        second = torch.load(again / stage / "policy.pt", weights_only=True)
+        assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first), stage
+    # the ES stage's last mean weights (the kept driver of a tiny run may still be its start)
+    with np.load(out / "es" / "es_state.npz") as first, np.load(again / "es" / "es_state.npz") as second:
+        assert np.array_equal(first["theta"], second["theta"]) and np.array_equal(first["m"], second["m"])
 
 
 def test_resume_of_a_finished_run_says_so(tiny_run):
