@@ -116,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     driver = state.get("driver")
-    if driver:
+    if driver and (driver.get("result") or {}).get("termination") != "finished":
+        print(f"done, but this run failed: its driver in {out / 'driver'} does not finish the nominal run "
+              f"({(driver.get('result') or {}).get('termination')}) after {driver['cpu_seconds'] / 60:.1f} CPU-min; "
+              "try another --seed")
+    elif driver:
         print(f"done: driver in {out / 'driver'} ({driver['cpu_seconds'] / 60:.1f} CPU-min); "
               f"ship it with: python -m agents.export {out}")
     else:

@@ -40,6 +40,9 @@ def export(run_dir: Path, models: Path | None = None) -> list[Path]:
     if not meta.get("from_scratch") or not meta.get("command"):
         raise ValueError(f"{run_dir} was not made by the one command from scratch (stages "
                          f"{state.get('stages_requested')}); only such runs are shipped")
+    if (meta.get("result") or {}).get("termination") != "finished":
+        raise ValueError(f"{run_dir}: its driver does not finish the nominal run "
+                         f"({(meta.get('result') or {}).get('termination')}); a run that failed is not shipped")
     tyre, layout = int(state["tyre"]), str(state["layout"])
     written = []
     for variant, source, history, extra in (

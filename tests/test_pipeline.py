@@ -150,9 +150,19 @@ def test_sac_budget_already_reached_is_reported_not_a_crash(tiny_run, capsys):
 
 
 def test_export_ships_both_stages_of_a_from_scratch_run(tiny_run, tmp_path):
+    import shutil
+
     from agents.export import export
 
-    out, _ = tiny_run
+    tiny, done = tiny_run
+    assert "this run failed" in done.stdout  # a tiny driver does not finish, and the command says so
+    with pytest.raises(ValueError, match="does not finish the nominal run"):
+        export(tiny, models=tmp_path / "models")  # so it is not shipped
+    out = tmp_path / "run"  # the same run as if its driver had finished, to ship
+    shutil.copytree(tiny, out)
+    state = json.loads((out / "pipeline.json").read_text())
+    state["driver"]["result"]["termination"] = "finished"
+    (out / "pipeline.json").write_text(json.dumps(state))
     written = export(out, models=tmp_path / "models")
     assert written == [tmp_path / "models" / "sac-es" / "tyre2_fwd", tmp_path / "models" / "tyre2_fwd"]
     es_meta = json.loads((written[0] / "meta.json").read_text())
