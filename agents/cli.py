@@ -104,7 +104,7 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .pipeline import STAGES, run, run_name
+    from .pipeline import STAGES, driver_failed, run, run_name
 
     args, sac, es = parse(argv)
     stages = STAGES if args.stage == "all" else (args.stage,)
@@ -116,10 +116,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     driver = state.get("driver")
-    if driver and (driver.get("result") or {}).get("termination") != "finished":
+    if driver and driver_failed(driver):
         print(f"done, but this run failed: its driver in {out / 'driver'} does not finish the nominal run "
-              f"({(driver.get('result') or {}).get('termination')}) after {driver['cpu_seconds'] / 60:.1f} CPU-min; "
-              "try another --seed")
+              f"({driver_failed(driver)}) after {driver['cpu_seconds'] / 60:.1f} CPU-min; try another --seed")
     elif driver:
         print(f"done: driver in {out / 'driver'} ({driver['cpu_seconds'] / 60:.1f} CPU-min); "
               f"ship it with: python -m agents.export {out}")

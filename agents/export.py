@@ -24,7 +24,7 @@ from typing import Any
 from uturn_env.files import write_atomic
 
 from . import model_folder
-from .pipeline import DRIVER, STATE
+from .pipeline import DRIVER, STATE, driver_failed
 
 
 def export(run_dir: Path, models: Path | None = None) -> list[Path]:
@@ -40,9 +40,10 @@ def export(run_dir: Path, models: Path | None = None) -> list[Path]:
     if not meta.get("from_scratch") or not meta.get("command"):
         raise ValueError(f"{run_dir} was not made by the one command from scratch (stages "
                          f"{state.get('stages_requested')}); only such runs are shipped")
-    if (meta.get("result") or {}).get("termination") != "finished":
-        raise ValueError(f"{run_dir}: its driver does not finish the nominal run "
-                         f"({(meta.get('result') or {}).get('termination')}); a run that failed is not shipped")
+    failure = driver_failed(meta)
+    if failure:
+        raise ValueError(f"{run_dir}: its driver does not finish the nominal run ({failure}); a run that failed is "
+                         "not shipped")
     tyre, layout = int(state["tyre"]), str(state["layout"])
     written = []
     for variant, source, history, extra in (

@@ -158,6 +158,13 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
     return state
 
 
+def driver_failed(meta: dict[str, Any]) -> str | None:
+    """How the driver of a finished run (its ``meta.json``) ends its nominal run when that is not a finish (the run
+    failed: not shipped), else None."""
+    termination = (meta.get("result") or {}).get("termination")
+    return None if termination == "finished" else str(termination)
+
+
 def sac_stage_done(done: dict[str, Any] | None, sac: TrainConfig) -> bool:
     """Whether the SAC stage is over: its budget reached and its kept actor finishing every evaluation run, or its
     extended budget (``TrainConfig.timestep_cap``) reached (an actor that never finishes goes on to ES regardless)."""
