@@ -68,8 +68,13 @@ def tracker(results: Path = RESULTS) -> str:
     return _section(results / "tracker.md")
 
 
+def time_loss(results: Path = RESULTS) -> str:
+    return _section(results / "time_loss.md")
+
+
 BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training,
-                                            "shipped": shipped, "bench_ocp": bench_ocp, "tracker": tracker}
+                                            "shipped": shipped, "bench_ocp": bench_ocp, "tracker": tracker,
+                                            "time_loss": time_loss}
 
 
 def _pattern(name: str) -> re.Pattern[str]:
