@@ -1,7 +1,7 @@
 """Where the shipped drivers lose their time to the optimum, and what a margin to the road edge costs.
 
     python -m eval.time_loss                      # the 12 cells -> results/time_loss.{md,json}
-    python -m eval.time_loss --cells 4-awd,1-awd --margins 0.5,1
+    python -m eval.time_loss --cells 4-awd,1-awd   # re-measure these cells, keep the others' rows
     python -m eval.time_loss --report-only        # rewrite time_loss.md from time_loss.json
 
 Two measurements per cell, both from the nominal (Table 3) start:
@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from eval.leaderboard import RESULTS, parse_cells  # noqa: E402
 from uturn_env.files import write_atomic  # noqa: E402
+from uturn_env.paper import CELLS  # noqa: E402
 
 MARGINS = (0.25, 0.5, 1.0, 1.5)  # [m] road-edge margins priced by default
 SEGMENTS = ("first straight", "arc", "second straight")  # the U-turn's road segments, in order
@@ -50,7 +51,7 @@ def edge_distance(states: np.ndarray, model: Any, road: Any) -> np.ndarray:
     negative once an axle is past an edge (the env's off-road rule)."""
     from uturn_env.episode import axle_offsets
 
-    rear, front = axle_offsets(np.asarray(states, dtype=float).T, model, _NumpyOps)
+    rear, front = axle_offsets(list(np.asarray(states, dtype=float).T), model, _NumpyOps)
     low, high = -road.right_width, road.left_width
     return np.minimum.reduce([rear - low, high - rear, front - low, high - front])
 
@@ -177,32 +178,35 @@ def to_markdown(rows: list[dict[str, Any]], margins: tuple[float, ...], command:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m eval.time_loss", description=__doc__.split("\n\n")[0])
     p.add_argument("--cells", default="all", help="cells, e.g. 4-awd,1-fwd (default all)")
-    p.add_argument("--margins", default=",".join(f"{m:g}" for m in MARGINS),
-                   help="road-edge margins [m] to price, comma separated")
     p.add_argument("--out", default=str(RESULTS), help="results folder (default results/)")
     p.add_argument("--report-only", action="store_true", help="rewrite time_loss.md from time_loss.json, no runs")
     args = p.parse_args(argv)
     try:
         cells = parse_cells(args.cells)
-        margins = tuple(float(x) for x in args.margins.split(","))
     except ValueError as err:
         p.error(str(err))
     out = Path(args.out)
     if args.report_only:
         saved = json.loads((out / "time_loss.json").read_text())
         margins = tuple(float(k) for k in saved[0]["margin_price_pct"])
-        command = "python -m eval.time_loss" + ("" if len(saved) == 12 else " --cells " + ",".join(
+        command = "python -m eval.time_loss" + ("" if len(saved) == len(CELLS) else " --cells " + ",".join(
             f"{r['tyre']}-{r['layout']}" for r in saved))
         write_atomic(out / "time_loss.md", to_markdown(saved, margins, command))
         print(f"wrote {out / 'time_loss.md'}")
         return
     rows = []
     for tyre, layout in cells:
-        rows.append(cell_row(tyre, layout, margins))
-        print(to_markdown(rows[-1:], margins, "").splitlines()[-1], flush=True)
-    command = "python -m eval.time_loss" + ("" if args.cells == "all" else f" --cells {args.cells}")
+        rows.append(cell_row(tyre, layout, MARGINS))
+        print(to_markdown(rows[-1:], MARGINS, "").splitlines()[-1], flush=True)
+    saved = out / "time_loss.json"
+    if saved.exists():  # rows of other cells are kept: --cells re-measures those cells only
+        fresh = {(r["tyre"], r["layout"]) for r in rows}
+        rows += [r for r in json.loads(saved.read_text()) if (r["tyre"], r["layout"]) not in fresh]
+        rows.sort(key=lambda r: CELLS.index((r["tyre"], r["layout"])))
+    command = "python -m eval.time_loss" + ("" if len(rows) == len(CELLS) else " --cells " + ",".join(
+        f"{r['tyre']}-{r['layout']}" for r in rows))
     write_atomic(out / "time_loss.json", json.dumps(rows, indent=2))
-    write_atomic(out / "time_loss.md", to_markdown(rows, margins, command))
+    write_atomic(out / "time_loss.md", to_markdown(rows, MARGINS, command))
     print(f"wrote {out / 'time_loss.md'}")
 
 

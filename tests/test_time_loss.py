@@ -70,3 +70,19 @@ def test_no_margin_is_the_shipped_optimum_and_a_margin_costs():
     assert prices["0.5"] > 0.1
     with pytest.raises(ValueError, match="margin must be"):
         time_loss.margin_price(4, "awd", (5.0,))
+
+
+def test_cells_option_keeps_the_other_cells_rows(tmp_path, monkeypatch):
+    import json
+
+    prices = {f"{m:g}": 0.5 * m for m in time_loss.MARGINS}
+
+    def row(tyre, layout, margins):
+        return {"tyre": tyre, "layout": layout, "termination": "off_road", "margin_price_pct": prices}
+
+    monkeypatch.setattr(time_loss, "cell_row", row)
+    time_loss.main(["--cells", "4-awd,2-fwd", "--out", str(tmp_path)])
+    time_loss.main(["--cells", "1-fwd", "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "time_loss.json").read_text())
+    assert [(r["tyre"], r["layout"]) for r in rows] == [(1, "fwd"), (2, "fwd"), (4, "awd")]
+    assert "--cells 1-fwd,2-fwd,4-awd" in (tmp_path / "time_loss.md").read_text()
