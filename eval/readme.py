@@ -44,37 +44,21 @@ def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
     return "\n".join(out).strip()
 
 
-def leaderboard(results: Path = RESULTS) -> str:
-    return _section(results / "leaderboard.md", "## Summary")
+#: Each generated block: the results file it comes from and the line after which its first table starts (None: the
+#: file's first table).
+SOURCES: dict[str, tuple[str, str | None]] = {
+    "leaderboard": ("leaderboard.md", "## Summary"), "seeds": ("seeds.md", None), "training": ("training.md", None),
+    "shipped": ("shipped.md", None), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
+    "time_loss": ("time_loss.md", None),
+}
 
 
-def seeds(results: Path = RESULTS) -> str:
-    return _section(results / "seeds.md")
+def _block(name: str) -> Callable[[Path], str]:
+    file, heading = SOURCES[name]
+    return lambda results=RESULTS: _section(results / file, heading)
 
 
-def training(results: Path = RESULTS) -> str:
-    return _section(results / "training.md")
-
-
-def shipped(results: Path = RESULTS) -> str:
-    return _section(results / "shipped.md")
-
-
-def bench_ocp(results: Path = RESULTS) -> str:
-    return _section(results / "bench_ocp.md")
-
-
-def tracker(results: Path = RESULTS) -> str:
-    return _section(results / "tracker.md")
-
-
-def time_loss(results: Path = RESULTS) -> str:
-    return _section(results / "time_loss.md")
-
-
-BLOCKS: dict[str, Callable[[Path], str]] = {"leaderboard": leaderboard, "seeds": seeds, "training": training,
-                                            "shipped": shipped, "bench_ocp": bench_ocp, "tracker": tracker,
-                                            "time_loss": time_loss}
+BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURCES}
 
 
 def _pattern(name: str) -> re.Pattern[str]:
