@@ -85,3 +85,11 @@ def test_action_replay_driver_and_file_errors(tmp_path) -> None:
         ocp.load_env(tmp_path / "foreign.npz")
     with pytest.raises(ValueError, match="layout"):
         ocp.load_env_optimum(1, "4wd")
+
+
+def test_solve_env_rejects_bad_action_limits():
+    from uturn_env.ocp import solve_env
+
+    for bad in ((0.05, 1.0), (1.0, 1.2), (0.9,), "0.9", (True, 1.0)):
+        with pytest.raises(ValueError, match="action_limits"):
+            solve_env(4, "awd", action_limits=bad)  # type: ignore[arg-type]

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eval.tracker import NOMINAL_GAP_TARGET
 from uturn_env import RANDOM_START, UTurnEnv
 from uturn_env.dynamics import OMEGA_F, OMEGA_R, SS
 from uturn_env.evaluation import rollout
-from uturn_env.ocp import CHAIN, ActionReplayDriver, load_env_optimum
-from uturn_env.ocp.env_optimum import EnvOptimum, env_step_functions, wheel_locks
+from uturn_env.ocp import CHAIN, ActionReplayDriver, load_env_optimum, load_optimum
+from uturn_env.ocp.env_optimum import EnvOptimum, env_step_functions, replay, wheel_locks
+from uturn_env.ocp.headroom import TUNED_HEADROOM, tracker_reference
 from uturn_env.ocp.mpc import MPCSettings, make_mpc
 from uturn_env.ocp.tracker import TRACKED, TUNED, linearise, make_tracker, state_from_obs, step_jacobians
 
@@ -146,3 +148,36 @@ def test_jacobians_hold_the_reference_wheel_lock():
         assert np.max(np.abs(jac_z[k] - fd) / scale) < 1e-3, k
         if locked[k]:
             assert np.all(jac_z[k][[OMEGA_R, OMEGA_F]] == 0.0)
+
+
+def test_headroom_references_keep_their_steer_limit_and_replay_in_the_env():
+    """Each stored headroom reference keeps the steer command within its limit (and uses it: the bound is what
+    changed it from the env optimum, whose steer command reaches +-1), finishes in the env replayed open loop from
+    the nominal start with its recorded time, and stays within the nominal target of the OCP optimum."""
+    assert TUNED_HEADROOM
+    for (tyre, layout), limit in TUNED_HEADROOM.items():
+        assert 0.1 <= limit < 1.0
+        reference = tracker_reference(tyre, layout)
+        steer = np.abs(reference.actions[:, 0])
+        assert steer.max() <= limit + 1e-9
+        assert steer.max() > limit - 1e-4
+        assert np.abs(load_env_optimum(tyre, layout).actions[:, 0]).max() > 0.999
+        run = replay(tyre, layout, reference.actions)
+        assert run["termination"] == "finished"
+        assert abs(run["manoeuvre_time"] - reference.manoeuvre_time) < 1e-9
+        assert run["manoeuvre_time"] <= load_optimum(tyre, layout).manoeuvre_time * (1 + NOMINAL_GAP_TARGET / 100)
+
+
+def test_mpc_tracks_the_headroom_reference_from_the_nominal_start():
+    tyre, layout = next(iter(TUNED_HEADROOM))
+    reference = tracker_reference(tyre, layout)
+    episode = rollout(UTurnEnv(tyre, layout), make_mpc(tyre, layout), seed=0)
+    assert episode.finished
+    assert abs(episode.time - reference.manoeuvre_time) < 1e-4
+    assert abs(episode.time - load_env_optimum(tyre, layout).manoeuvre_time) > 1e-4  # not the env optimum's run
+
+
+def test_headroom_rejects_a_bad_steer_limit():
+    for bad in (0.0, 1.5, True, "0.9"):
+        with pytest.raises(ValueError, match="steer_limit"):
+            tracker_reference(2, "rwd", bad)  # type: ignore[arg-type]

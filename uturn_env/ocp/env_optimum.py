@@ -285,7 +285,7 @@ class _EnvNLP:
 
 
 def _build(env: UTurnEnv, n_steps: int, margin: float, exit_conditions: bool, options: dict[str, Any],
-           verbose: bool) -> _EnvNLP:
+           verbose: bool, action_limits: tuple[float, float] = (1.0, 1.0)) -> _EnvNLP:
     import casadi as ca
 
     from ..backend import CasadiOps
@@ -339,8 +339,9 @@ def _build(env: UTurnEnv, n_steps: int, margin: float, exit_conditions: bool, op
     start = np.asarray(env.reset()[1]["state"].tolist() + [0.0, 0.0]) / Z_SCALE  # reset() without options: Table 3
     lbz, ubz = np.full((n + 1, N_SIM), -np.inf), np.full((n + 1, N_SIM), np.inf)
     lbz[0] = ubz[0] = start
-    lbx = np.concatenate([lbz.ravel(), -np.ones(2 * n)])
-    ubx = np.concatenate([ubz.ravel(), np.ones(2 * n)])
+    bound = np.tile(np.asarray(action_limits, dtype=float), n)
+    lbx = np.concatenate([lbz.ravel(), -bound])
+    ubx = np.concatenate([ubz.ravel(), bound])
     return _EnvNLP(solver=solver, n_steps=n, lbx=lbx, ubx=ubx, lbg=np.concatenate(lbg), ubg=np.concatenate(ubg),
                    stage_block=stage_block)
 
@@ -484,7 +485,7 @@ def _guess(env: UTurnEnv, n_steps: int, warm_start: OCPResult | EnvOptimum,
 
 def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | None = None,
               margin: float = ROAD_MARGIN, n_steps: int | None = None, exit_conditions: bool = True,
-              friction_scale: float = 1.0,
+              friction_scale: float = 1.0, action_limits: tuple[float, float] = (1.0, 1.0),
               ipopt_options: dict[str, Any] | None = None, max_tries: int = 6, verbose: bool = False) -> EnvOptimum:
     """The env optimum of a cell (module docstring), replayed in the env.
 
@@ -498,6 +499,9 @@ def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | No
         exit_conditions: impose Table 3's beta = Omega = alpha = 0 at the exit (the OCP's finish).
         friction_scale: solve for a car whose tyre peak friction D is scaled by this (the recorded replay is that
             car's too): below 1, a trajectory with a grip reserve, as a reference for a feedback driver.
+        action_limits: (steer, torque): the actions are kept within +-these, fractions of the env's [-1, 1]
+            (its steer and torque rate limits): below 1, a trajectory with actuator headroom, as a reference for
+            a feedback driver (the recorded replay is in the env with its own limits).
         ipopt_options: IPOPT options overriding the defaults.
     """
     if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin < 1.0:
@@ -505,6 +509,10 @@ def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | No
     if isinstance(friction_scale, bool) or not isinstance(friction_scale, (int, float)) or not (
             0.5 <= friction_scale <= 1.5):
         raise ValueError(f"friction_scale must be a number in [0.5, 1.5], got {friction_scale!r}")
+    if (not isinstance(action_limits, (tuple, list)) or len(action_limits) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.1 <= v <= 1.0
+                   for v in action_limits)):
+        raise ValueError(f"action_limits must be two numbers in [0.1, 1] (steer, torque), got {action_limits!r}")
     started = _time.perf_counter()
     ocp = load_optimum(tyre, layout)
     guess_from: OCPResult | EnvOptimum = warm_start if warm_start is not None else ocp
@@ -532,7 +540,7 @@ def solve_env(tyre: int, layout: str, *, warm_start: OCPResult | EnvOptimum | No
         for _ in range(max_tries):
             if (n, mu_init) not in builds:
                 builds[(n, mu_init)] = _build(env, n, margin, exit_conditions, {**options, "mu_init": mu_init},
-                                              verbose)
+                                              verbose, (float(action_limits[0]), float(action_limits[1])))
             nlp = builds[(n, mu_init)]
             states, actions = _guess(env, n, start_from, sampled=kind == "sampled")
             no_lock = kind.endswith("no-lock")

@@ -1,6 +1,11 @@
 """A linear time-varying MPC around the env optimum: the TV-LQR of :mod:`uturn_env.ocp.tracker` with the road edges
 and the action bounds as constraints.
 
+The reference is the cell's tracker reference (:func:`~uturn_env.ocp.headroom.tracker_reference`): the shipped env
+optimum, or in the cells of :data:`~uturn_env.ocp.headroom.TUNED_HEADROOM` the env optimum solved with the steer
+command kept inside a tighter bound, so that the MPC (which keeps the env's full bounds) has steer rate left to
+correct a perturbed start.
+
 Same reference, same scheduling on ss and the same projected linearisation (A~_k, B~_k) as the LQR. At every
 control step, with the car at ss in [ss_ref[k], ss_ref[k + 1]) and the deviation dz (15, TRACKED order) from the
 reference interpolated at ss, a QP over the next ``horizon`` action deviations du_j = a_j - a_ref[k + j]:
@@ -27,7 +32,8 @@ import numpy as np
 
 from ..dynamics import ALPHA, SN, SS, V
 from ..env import UTurnEnv
-from .env_optimum import EnvOptimum, load_env_optimum
+from .env_optimum import EnvOptimum
+from .headroom import tracker_reference
 from .tracker import (
     TRACKED,
     Linearisation,
@@ -200,10 +206,12 @@ class MPCTracker:
 
 def make_mpc(tyre: int, layout: str, reference: EnvOptimum | None = None, weights: TrackerWeights | None = None,
              settings: MPCSettings | None = None, linear: Linearisation | None = None) -> MPCTracker:
-    """The LTV-MPC of a cell around ``reference`` (the shipped env optimum by default), with the LQR weights
+    """The LTV-MPC of a cell around ``reference`` (by default the cell's tracker reference,
+    :func:`~uturn_env.ocp.headroom.tracker_reference`: the shipped env optimum, or in the cells of
+    :data:`~uturn_env.ocp.headroom.TUNED_HEADROOM` the env optimum with steer-rate headroom), with the LQR weights
     ``weights`` (the cell's ``TUNED`` by default) and ``settings`` (the cell's :data:`TUNED_MPC` by default);
     ``linear``: its :func:`~uturn_env.ocp.tracker.linearise` if already computed."""
-    reference = reference if reference is not None else load_env_optimum(tyre, layout)
+    reference = reference if reference is not None else tracker_reference(tyre, layout)
     weights = weights or tuned_weights(tyre, layout)
     linear = linear if linear is not None else linearise(UTurnEnv(tyre, layout), reference)
     lqr = make_tracker(tyre, layout, reference, weights, linear)
