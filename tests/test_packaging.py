@@ -38,7 +38,7 @@ def shipped(folder: str, patterns: tuple[str, ...]) -> list[str]:
 
 
 def test_wheel_carries_packages_data_and_drivers(wheel_names):
-    expected = (shipped("uturn_env", ("**/*.py", "data/optima/*.npz"))
+    expected = (shipped("uturn_env", ("**/*.py", "data/optima/*.npz", "data/env_optima/*.npz", "ocp/references/*.npz"))
                 + shipped("agents", ("**/*.py", "sac.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.json",
                                      "models/**/*.csv"))
                 + shipped("eval", ("*.py", "*.md")))
