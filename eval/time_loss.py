@@ -197,7 +197,8 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for tyre, layout in cells:
         rows.append(cell_row(tyre, layout, MARGINS))
-        print(to_markdown(rows[-1:], MARGINS, "").splitlines()[-1], flush=True)
+        print(next(line for line in to_markdown(rows[-1:], MARGINS, "").splitlines()
+                   if line.startswith(f"| {tyre}-{layout} ")), flush=True)
     saved = out / "time_loss.json"
     if saved.exists():  # rows of other cells are kept: --cells re-measures those cells only
         fresh = {(r["tyre"], r["layout"]) for r in rows}
