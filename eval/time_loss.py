@@ -42,16 +42,13 @@ MARGINS = (0.25, 0.5, 1.0, 1.5)  # [m] road-edge margins priced by default
 SEGMENTS = ("first straight", "arc", "second straight")  # the U-turn's road segments, in order
 
 
-class _NumpyOps:
-    sin = staticmethod(np.sin)
-
-
 def edge_distance(states: np.ndarray, model: Any, road: Any) -> np.ndarray:
     """Smallest distance [m] of the rear and front axle centres to the road edges, per row of ``states`` (n, 14):
     negative once an axle is past an edge (the env's off-road rule)."""
+    from uturn_env.backend import NUMPY
     from uturn_env.episode import axle_offsets
 
-    rear, front = axle_offsets(list(np.asarray(states, dtype=float).T), model, _NumpyOps)
+    rear, front = axle_offsets(list(np.asarray(states, dtype=float).T), model, NUMPY)
     low, high = -road.right_width, road.left_width
     return np.minimum.reduce([rear - low, high - rear, front - low, high - front])
 
