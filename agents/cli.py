@@ -1,6 +1,7 @@
 """``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, then robust ES).
 
     python train.py --tyre 4 --layout awd                 # the whole pipeline -> runs/tyre4_awd/driver
+    python train.py --tyre 4 --layout awd --candidates 1  # one candidate run instead of screening two
     python train.py --tyre 4 --layout awd --resume        # continue after a kill, at whatever stage it reached
     python train.py --tyre 4 --layout awd --seed 3        # another seed -> runs/tyre4_awd_seed3
     python train.py --tyre 4 --layout awd --stage sac     # the SAC stage only
@@ -57,6 +58,7 @@ def _overridden_fields() -> dict[str, list[str]]:
 def build_parser() -> argparse.ArgumentParser:
     from .config import TrainConfig
     from .finetune import ESConfig
+    from .pipeline import Selection
 
     p = argparse.ArgumentParser(prog="python train.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
     p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
+    pick = p.add_argument_group("candidates (agents.pipeline.Selection)")
+    for f in fields(Selection):
+        pick.add_argument(f"--{f.name.replace('_', '-')}", dest=f"pick_{f.name}", default=None,
+                          help=f"(default {_default(f)!r})", **_flag_type(_default(f)))
     overridden = _overridden_fields()
     sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; per-cell overrides: agents/sac.toml)")
     for f in fields(TrainConfig):
@@ -84,11 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any]:
-    """Command line -> (arguments, SAC TrainConfig, ESConfig); exits with status 2 and a clear message on bad
-    values."""
+def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, Any]:
+    """Command line -> (arguments, SAC TrainConfig, ESConfig, Selection); exits with status 2 and a clear message
+    on bad values."""
     from .config import resolve
     from .finetune import ESConfig
+    from .pipeline import Selection
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -98,20 +105,26 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any]:
         es_values = {k[3:]: v for k, v in values.items() if k.startswith("es_") and v is not None}
         es = ESConfig(**{"seed": sac.seed, **es_values})
         es.check()
+        selection = Selection(**{k[5:]: v for k, v in values.items() if k.startswith("pick_") and v is not None})
+        whole = args.stage == "all" and args.source is None
+        selection.check(es if whole else None)
+        if not whole and selection.candidates != 1 and args.pick_candidates is not None:
+            raise ValueError(f"--candidates {selection.candidates} needs the whole pipeline (no --stage, no --from); "
+                             "a stage run is one candidate")
     except (ValueError, TypeError) as err:
         parser.error(str(err))  # exit status 2
-    return args, sac, es
+    return args, sac, es, selection
 
 
 def main(argv: list[str] | None = None) -> int:
     from .pipeline import STAGES, driver_failed, run, run_name
 
-    args, sac, es = parse(argv)
+    args, sac, es, selection = parse(argv)
     stages = STAGES if args.stage == "all" else (args.stage,)
     out = args.out or Path("runs") / run_name(sac.tyre, sac.layout, sac.seed)
     try:
         state = run(sac, es, out, stages=stages, source=args.source, resume=args.resume,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, selection=selection)
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -5,8 +5,8 @@ CPU and wall seconds per stage, env steps, episodes, git commit, thread settings
 
 * the final driver (``<run>/driver``, the ES stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
   default driver of ``agents.load``;
-* the SAC stage's kept actor (``<run>/sac/best``) of the same run to ``agents/models/tyre<T>_<layout>/`` (variant
-  ``sac``).
+* the SAC stage's kept actor of the same run (``<run>/sac/best``; of a run of several candidates, the kept one's
+  ``<run>/seed<k>/sac/best``) to ``agents/models/tyre<T>_<layout>/`` (variant ``sac``).
 
 Only runs made by the one command (``python train.py --tyre T --layout L [--seed S]``, all stages, from scratch)
 are shipped; a stage-only run or one started from a given driver is refused.
@@ -24,7 +24,7 @@ from typing import Any
 from uturn_env.files import write_atomic
 
 from . import model_folder
-from .pipeline import DRIVER, STATE, driver_failed
+from .pipeline import DRIVER, STATE, driver_failed, kept_folder
 
 
 def export(run_dir: Path, models: Path | None = None) -> list[Path]:
@@ -45,10 +45,11 @@ def export(run_dir: Path, models: Path | None = None) -> list[Path]:
         raise ValueError(f"{run_dir}: its driver does not finish the nominal run ({failure}); a run that failed is "
                          "not shipped")
     tyre, layout = int(state["tyre"]), str(state["layout"])
+    made_in = kept_folder(run_dir, state)  # the kept candidate's stages
     written = []
     for variant, source, history, extra in (
-            ("sac-es", run_dir / DRIVER, run_dir / "es" / "es.csv", {}),
-            ("sac", run_dir / "sac" / "best", run_dir / "sac" / "eval.csv",
+            ("sac-es", run_dir / DRIVER, made_in / "es" / "es.csv", {}),
+            ("sac", made_in / "sac" / "best", made_in / "sac" / "eval.csv",
              {"variant": "sac", "stage": "sac", "result": meta.get("sac_result"),
               "note": "the SAC-stage actor of the same run; the sac-es driver is this actor after the ES stage"})):
         target = model_folder(tyre, layout, variant, models)

@@ -287,10 +287,13 @@ def source_folder(tyre: int, layout: str, source: str | None) -> Path:
 
 
 def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, config: ESConfig | None = None,
-             resume: bool = False, log: Any = print, progress: Any = None) -> dict[str, Any]:
+             resume: bool = False, log: Any = print, progress: Any = None,
+             stop_at: int | None = None) -> dict[str, Any]:
     """Run (or resume) one fine-tuning in ``out``; returns the kept evaluation. See the module docstring.
     ``progress(iteration, total, result)`` is called after every iteration (``result`` after evaluations, else
-    None). CPU and wall time are carried over resumes (``es_state.npz``)."""
+    None). CPU and wall time are carried over resumes (``es_state.npz``). ``stop_at`` (a multiple of
+    ``eval_every``) pauses the run after that many iterations, checkpointed: resumed later, it goes on exactly as
+    if it had not stopped (the pipeline's screening of candidates, :mod:`agents.pipeline`)."""
     import torch
 
     from . import SACDriver
@@ -300,6 +303,10 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     out = Path(out)
     es = config or ESConfig()
     es.check()
+    if stop_at is not None and (isinstance(stop_at, bool) or not isinstance(stop_at, int) or stop_at < 1
+                                or stop_at % es.eval_every):
+        raise ValueError(f"stop_at must be a positive multiple of eval_every={es.eval_every}, got {stop_at!r}")
+    end = es.iterations if stop_at is None else min(stop_at, es.iterations)
     settings: dict[str, Any] = {"tyre": tyre, "layout": layout, "source": str(source_folder(tyre, layout, source)),
                                 **asdict(es)}
     state_file = out / CHECKPOINT
@@ -367,7 +374,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         _history(out, best_result)
         log(_line(best_result, "start"))
     half = es.population // 2
-    for iteration in range(start_iteration, es.iterations):
+    for iteration in range(start_iteration, end):
         rng = np.random.default_rng([es.seed, iteration])
         eps = rng.standard_normal((half, vector.size))
         thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])

@@ -16,17 +16,28 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
 steps and episodes, git commit, thread settings). ``pipeline.json`` records each finished stage. A killed run
 continues with ``--resume`` at the stage and checkpoint it reached; a finished one says so.
+
+**Candidates** (:class:`Selection`): the same recipe lands far apart from seed to seed (``results/seeds.md``: a
+gap spread of several points in a cell, and a seed whose SAC actor never finishes), and how a seed will end shows
+early. So by default the command trains ``candidates`` runs of the two stages above, each in its own sub-folder
+``seed<k>/`` of the run folder with seeds ``k = candidates * seed + i``, pauses each after ``screen_iterations`` ES
+iterations, keeps the one whose nominal time was lowest over its last evaluations before that point (the screen,
+:func:`screen`), and finishes only that one's ES stage. The driver, ``meta.json`` and the shipped SAC actor are the
+kept candidate's; the CPU time of the others up to the screen is the ``screen`` stage of the budget.
+``--candidates 1`` runs one candidate with the run seed itself, in the run folder (the layout above).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import shutil
+import statistics
 import subprocess
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,9 +58,49 @@ def run_name(tyre: int, layout: str, seed: int = 0) -> str:
     return cell_name(tyre, layout) + (f"_seed{seed}" if seed else "")
 
 
-def command_line(tyre: int, layout: str, seed: int = 0) -> str:
+@dataclass(frozen=True)
+class Selection:
+    """How many candidate runs the pipeline trains, and when and how it keeps one (module docstring; one home for
+    these defaults). The screen compares the median nominal time of each candidate's evaluations in its ES
+    iterations ``(screen_iterations - screen_window, screen_iterations]``; an evaluation that did not finish counts
+    as infinitely slow."""
+
+    candidates: int = 2
+    screen_iterations: int = 300
+    screen_window: int = 100
+
+    def check(self, es: ESConfig | None = None) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{f.name} must be an integer >= 1, got {value!r}")
+        if self.screen_window > self.screen_iterations:
+            raise ValueError(f"screen_window ({self.screen_window}) must be <= screen_iterations "
+                             f"({self.screen_iterations})")
+        if es is not None and self.candidates > 1:
+            if self.screen_iterations >= es.iterations:
+                raise ValueError(f"screen_iterations ({self.screen_iterations}) must be below the ES iterations "
+                                 f"({es.iterations}) when there are {self.candidates} candidates")
+            if self.screen_iterations % es.eval_every or self.screen_window < es.eval_every:
+                raise ValueError(f"screen_iterations ({self.screen_iterations}) must be a multiple of the ES "
+                                 f"eval_every ({es.eval_every}) and screen_window ({self.screen_window}) at least "
+                                 "that: the screen reads the evaluations")
+
+    def seeds(self, seed: int) -> list[int]:
+        """The candidates' seeds of a run seed (one candidate: the run seed itself)."""
+        return [self.candidates * seed + k for k in range(self.candidates)]
+
+    def flags(self) -> str:
+        """The command-line flags of the values that differ from the defaults."""
+        default = Selection()
+        return "".join(f" --{f.name.replace('_', '-')} {getattr(self, f.name)}" for f in fields(self)
+                       if getattr(self, f.name) != getattr(default, f.name))
+
+
+def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None) -> str:
     """The one command that makes a shipped driver."""
-    return f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
+    return (f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
+            + (selection.flags() if selection else ""))
 
 
 def git_commit() -> str | None:
@@ -77,11 +128,24 @@ def _read_state(run_dir: Path) -> dict[str, Any]:
 
 
 def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = STAGES,
-        source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print) -> dict[str, Any]:
+        source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print,
+        selection: Selection | None = None) -> dict[str, Any]:
     """Run (or resume) the pipeline in ``run_dir``; returns ``pipeline.json``'s content. ``stages`` picks stages
-    (``("es",)`` with ``source`` fine-tunes a given driver folder). See the module docstring."""
-    from .training import format_result, train
+    (``("es",)`` with ``source`` fine-tunes a given driver folder; a stage run is one candidate with the run seed).
+    ``selection`` (default :class:`Selection`) sets the candidates of a whole run. See the module docstring."""
+    selection = selection or Selection()
+    selection.check(es if stages == STAGES and source is None else None)
+    _check_folder(run_dir, stages, source, resume)
+    if stages != STAGES or source is not None:
+        return _run_one(sac, es, Path(run_dir), stages=stages, source=source, resume=resume, progress=progress,
+                        log=log, command=None)
+    if selection.candidates == 1:
+        return _run_one(sac, es, Path(run_dir), resume=resume, progress=progress, log=log,
+                        command=command_line(sac.tyre, sac.layout, sac.seed, selection))
+    return _run_candidates(sac, es, Path(run_dir), selection, resume=resume, progress=progress, log=log)
 
+
+def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, resume: bool) -> None:
     run_dir = Path(run_dir)
     unknown = [s for s in stages if s not in STAGES]
     if unknown or not stages:
@@ -92,11 +156,108 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
         raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or another --out")
     if resume and not run_dir.exists():
         raise FileNotFoundError(f"--resume: {run_dir} does not exist; start without --resume")
+
+
+def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Selection, *, resume: bool,
+                    progress: bool, log: Any) -> dict[str, Any]:
+    """The candidates of one run (module docstring): each to the screen, then the kept one to the end."""
     run_dir.mkdir(parents=True, exist_ok=True)
     state = _read_state(run_dir)
-    state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(stages),
-                 command=command_line(sac.tyre, sac.layout, sac.seed) if stages == STAGES and source is None
-                 else None)
+    state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(STAGES),
+                 command=command_line(sac.tyre, sac.layout, sac.seed, selection), selection=asdict(selection))
+    write_atomic(run_dir / STATE, json.dumps(state, indent=2))
+    seeds = selection.seeds(sac.seed)
+    screened = {}
+    for seed in seeds:
+        folder = run_dir / candidate_name(seed)
+        log(f"candidate {folder.name} ({seeds.index(seed) + 1} of {len(seeds)}): to the screen at "
+            f"{selection.screen_iterations} ES iterations")
+        _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, resume=folder.exists() and any(
+            folder.iterdir()), progress=progress, log=log, command=_candidate_command(sac, seed),
+            stop_es_at=selection.screen_iterations)
+        screened[folder.name] = screen(folder, selection)
+    kept = min(screened, key=lambda name: _screen_key(screened[name]))
+    state["candidates"], state["kept"] = screened, kept
+    write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
+    log("screen: " + ", ".join(f"{name} {_time_text(s['time'])}" for name, s in screened.items())
+        + f" -> {kept} goes on")
+    seed = screened[kept]["seed"]
+    inner = _run_one(replace(sac, seed=seed), replace(es, seed=seed), run_dir / kept, resume=True,
+                     progress=progress, log=log, command=_candidate_command(sac, seed))
+    others = [s for name, s in screened.items() if name != kept]
+    state["stages"] = {
+        "screen": {"candidates": [s["seed"] for s in others],
+                   **{key: round(sum(s[key] for s in others), 1) for key in ("cpu_seconds", "wall_seconds")},
+                   **{key: (None if any(s[key] is None for s in others) else sum(s[key] for s in others))
+                      for key in ("env_steps", "episodes")}},
+        "sac": inner["stages"]["sac"], "es": inner["stages"]["es"]}
+    _write_driver(run_dir, state, replace(sac, seed=seed), run_dir / kept)
+    return state
+
+
+def candidate_name(seed: int) -> str:
+    """The sub-folder of a candidate of a run with several."""
+    return f"seed{seed}"
+
+
+def _candidate_command(sac: TrainConfig, seed: int) -> str:
+    return command_line(sac.tyre, sac.layout, seed, Selection(candidates=1))
+
+
+def _time_text(value: float | None) -> str:
+    return "DNF" if value is None else f"{value:.3f} s"
+
+
+def _screen_key(screened: dict[str, Any]) -> tuple[float, float, int]:
+    """Lowest first: the screen time (DNF last), then the population cost, then the seed."""
+    cost = screened["es_cost"]
+    return (math.inf if screened["time"] is None else screened["time"], math.inf if cost is None else cost,
+            screened["seed"])
+
+
+def kept_folder(run_dir: Path, state: dict[str, Any]) -> Path:
+    """The folder whose ``sac/`` and ``es/`` made the run's driver: the kept candidate's, or the run's own."""
+    return Path(run_dir) / state["kept"] if state.get("kept") else Path(run_dir)
+
+
+def screen(folder: Path, selection: Selection) -> dict[str, Any]:
+    """A candidate at the screen: the median nominal time of its evaluations in the screen window (None, a DNF,
+    when half or more did not finish), the median population cost there (the tie-break), and what it cost to get
+    there."""
+    import csv
+
+    state = _read_state(folder)
+    rows = [r for r in csv.DictReader((folder / "es" / "es.csv").open())
+            if selection.screen_iterations - selection.screen_window < int(r["iteration"])
+            <= selection.screen_iterations]
+    at = [r for r in rows if int(r["iteration"]) == selection.screen_iterations]
+    if not at:
+        raise ValueError(f"{folder}: no ES evaluation at iteration {selection.screen_iterations} in es/es.csv")
+    times = [float(r["time"]) if r["termination"] == "finished" else math.inf for r in rows]
+    costs = [float(r["es_cost"]) for r in rows if r["es_cost"] not in ("", "nan")]
+    sac_stage = state["stages"]["sac"]
+    es_stage = state["stages"]["es"]
+    exact = es_stage.get("iterations") == selection.screen_iterations  # paused at the screen (else ran past it)
+    median = statistics.median(times)
+    return {"seed": int(state["seed"]), "time": median if math.isfinite(median) else None,
+            "es_cost": statistics.median(costs) if costs else None,
+            "cpu_seconds": sac_stage["cpu_seconds"] + float(at[0]["cpu_s"]),
+            "wall_seconds": sac_stage.get("wall_seconds", 0.0) + float(at[0]["wall_s"]),
+            "env_steps": sac_stage["env_steps"] + es_stage["env_steps"] if exact else None,
+            "episodes": sac_stage["episodes"] + es_stage["episodes"] if exact else None}
+
+
+def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = STAGES,
+             source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print,
+             command: str | None, stop_es_at: int | None = None) -> dict[str, Any]:
+    """One run of the stages in ``run_dir`` (the whole pipeline with one candidate, a candidate of several, or a
+    stage run); ``stop_es_at`` pauses its ES stage there (no driver is written then)."""
+    from .training import format_result, train
+
+    _check_folder(run_dir, stages, source, resume)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = _read_state(run_dir)
+    state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(stages), command=command)
     write_atomic(run_dir / STATE, json.dumps(state, indent=2))
 
     if "sac" in stages:
@@ -135,18 +296,20 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
 
         folder = run_dir / "es"
         done = state["stages"].get("es")
-        if done and done.get("iterations", 0) >= es.iterations:
-            log(f"stage es: already done ({done['iterations']} iterations, {format_result(done['best'])})")
+        target = es.iterations if stop_es_at is None else min(stop_es_at, es.iterations)
+        if done and done.get("iterations", 0) >= target:
+            log(f"stage es: already {'done' if target == es.iterations else 'at the screen'} "
+                f"({done['iterations']} iterations, {format_result(done['best'])})")
         else:
             started = time.time()
             again = resume and (folder / CHECKPOINT).exists()
             if resume and not again and folder.exists():
                 shutil.rmtree(folder)
             log(f"stage es: {'resuming' if again else 'fine-tuning'} {source} for {es.iterations} ES iterations "
-                f"-> {folder}")
+                + (f"(to {target} now) " if target < es.iterations else "") + f"-> {folder}")
             bar = _EsBar(es.iterations) if progress else None
             best = finetune(sac.tyre, sac.layout, folder, source=source, config=es, resume=again,
-                            log=bar.write if bar else log, progress=bar)
+                            log=bar.write if bar else log, progress=bar, stop_at=stop_es_at)
             if bar:
                 bar.close()
             stats = _es_stats(folder)
@@ -154,7 +317,8 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
                                      "wall_seconds": round(stats.get("wall_seconds") or time.time() - started, 1)}
             write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
             log(f"stage es: kept {format_result(best)} (iteration {best.get('iteration')})")
-        _write_driver(run_dir, state, sac)
+        if state["stages"]["es"]["iterations"] >= es.iterations:
+            _write_driver(run_dir, state, sac, run_dir)
     return state
 
 
@@ -184,9 +348,10 @@ def _es_stats(folder: Path) -> dict[str, Any]:
                 "episodes": int(data["episodes"])}
 
 
-def _write_driver(run_dir: Path, state: dict[str, Any], sac: TrainConfig) -> None:
-    """``driver/``: the kept ES actor with ``meta.json`` (what ``agents.export`` ships)."""
-    es_best = run_dir / "es" / "best"
+def _write_driver(run_dir: Path, state: dict[str, Any], sac: TrainConfig, made_in: Path) -> None:
+    """``driver/``: the kept ES actor of the stages in ``made_in`` with ``meta.json`` (what ``agents.export``
+    ships)."""
+    es_best = made_in / "es" / "best"
     target = run_dir / DRIVER
     target.mkdir(parents=True, exist_ok=True)
     for name in ("policy.pt", "config.json", "result.json"):
@@ -197,7 +362,9 @@ def _write_driver(run_dir: Path, state: dict[str, Any], sac: TrainConfig) -> Non
         "from_scratch": "sac" in stages and state.get("command") is not None,
         "variant": "sac-es",
         "uses_ocp_data": False,
-        "seed": sac.seed,
+        "seed": state.get("seed", sac.seed),
+        **({"selection": state["selection"], "candidates": state["candidates"], "kept": state["kept"],
+            "kept_seed": sac.seed} if state.get("kept") else {}),
         "cpu_seconds": round(sum(s.get("cpu_seconds", 0.0) for s in stages.values()), 1),
         "wall_seconds": round(sum(s.get("wall_seconds", 0.0) for s in stages.values()), 1),
         "stages": {name: {k: stage.get(k) for k in ("env_steps", "episodes", "cpu_seconds", "wall_seconds",

@@ -20,7 +20,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agents.pipeline import STATE
+from agents.pipeline import STATE, kept_folder
 from uturn_env.files import write_atomic
 
 MARKS = (10, 20, 30, 45, 60)  # [CPU-min]
@@ -34,13 +34,18 @@ def _float(text: str | None) -> float:
 
 
 def curve(run: Path) -> list[dict[str, float]]:
-    """(cpu_min, stage, gap, finish_rate, kept_gap, kept_finish) per evaluation of a run, in order."""
+    """(cpu_min, stage, gap, finish_rate, kept_gap, kept_finish) per evaluation of a run, in order. A run of several
+    candidates shows its kept candidate's evaluations after the others' CPU time up to the screen (as if they had
+    run first; no driver is kept before the screen)."""
+    state = json.loads((run / STATE).read_text()) if (run / STATE).exists() else {}
+    offset = float(((state.get("stages") or {}).get("screen") or {}).get("cpu_seconds") or 0.0)
+    run = kept_folder(run, state)
     points: list[dict[str, Any]] = []
-    sac_cpu = 0.0
+    sac_cpu = offset
     sac_file = run / "sac" / "eval.csv"
     if sac_file.exists():
         for r in csv.DictReader(sac_file.open()):
-            sac_cpu = _float(r.get("cpu_s"))
+            sac_cpu = offset + _float(r.get("cpu_s"))
             points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(r["time"]),
                            "gap": _float(r["gap_percent"]), "finish": _float(r["finish_rate"])})
     es_file = run / "es" / "es.csv"
@@ -140,9 +145,11 @@ def report(runs_dir: Path, out: Path) -> str:
              "Gap of the kept driver (best so far: every evaluation run finished first, then the nominal time) to "
              "the cell's optimum, in %; in brackets the finish rate of its evaluation runs where below 100 %. "
              "CPU minutes of the run's own process (one thread) and its compiler calls.", "",
-             "| run | command | SAC [CPU-min] | ES [CPU-min] | after SAC | "
+             "Screen: the CPU minutes of the run's other candidates up to the screen (`agents.pipeline.Selection`; the "
+             "SAC and ES columns are the kept candidate's, whose curve starts after them).", "",
+             "| run | command | screen [CPU-min] | SAC [CPU-min] | ES [CPU-min] | after SAC | "
              + " | ".join(f"{m} min" for m in MARKS) + " | final | final finish |",
-             "|---|---|---:|---:|---:|" + "---:|" * len(MARKS) + "---:|---:|"]
+             "|---|---|---:|---:|---:|---:|" + "---:|" * len(MARKS) + "---:|---:|"]
     curves = {}
     for run in runs:
         state = json.loads((run / STATE).read_text())
@@ -151,6 +158,7 @@ def report(runs_dir: Path, out: Path) -> str:
             continue
         curves[run.name] = points
         stages = state.get("stages", {})
+        screen_min = _minutes(stages.get("screen"))
         sac_min = _minutes(stages.get("sac"))
         es_min = _minutes(stages.get("es"))
         after_sac = [p for p in points if p["stage"] == "sac"]
@@ -158,7 +166,7 @@ def report(runs_dir: Path, out: Path) -> str:
         last = points[-1]
         done = "driver" in state
         lines.append(f"| {run.name} | {state.get('command') or 'stages ' + ','.join(state.get('stages_requested', []))}"
-                     f" | {sac_min} | {es_min}{'' if done else ' (unfinished)'} | "
+                     f" | {screen_min} | {sac_min} | {es_min}{'' if done else ' (unfinished)'} | "
                      f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
                      + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
     text = "\n".join(lines) + "\n"

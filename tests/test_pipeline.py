@@ -18,6 +18,8 @@ TINY_SAC = ["--timesteps", "400", "--learning-starts", "100", "--eval-freq", "20
             "--eval-starts", "1", "--max-timesteps", "400"]  # no extension: a tiny actor never finishes
 TINY_ES = ["--es-iterations", "2", "--es-eval-every", "1", "--es-eval-starts", "2", "--es-model-pool", "2",
            "--es-population", "4", "--es-starts", "3"]
+ONE = ["--candidates", "1"]  # one candidate: the tests of the stages themselves
+TINY_SCREEN = ["--screen-iterations", "1", "--screen-window", "1"]  # two candidates, screened after 1 ES iteration
 
 
 def train(*args):
@@ -28,7 +30,7 @@ def train(*args):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "run"
-    done = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES)
+    done = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES, *ONE)
     assert done.returncode == 0, done.stderr[-3000:]
     return out, done
 
@@ -38,7 +40,8 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     assert "stage sac:" in done.stdout and "stage es:" in done.stdout
     assert "nan" not in done.stdout.lower()  # an evaluation that does not finish prints DNF (reason)
     meta = json.loads((out / "driver" / "meta.json").read_text())
-    assert meta["command"] == "python train.py --tyre 2 --layout fwd"  # the flags of a tiny run are not recorded
+    # the flags of a tiny run are not recorded, those of the candidates are
+    assert meta["command"] == "python train.py --tyre 2 --layout fwd --candidates 1"
     assert meta["from_scratch"] is True and meta["uses_ocp_data"] is False and meta["variant"] == "sac-es"
     stages = meta["stages"]
     assert stages["sac"]["env_steps"] == 400
@@ -60,7 +63,7 @@ def test_the_command_is_deterministic(tiny_run, tmp_path):
 
     out, _ = tiny_run
     again = tmp_path / "again"
-    done = train("--tyre", "2", "--layout", "fwd", "--out", str(again), *TINY_SAC, *TINY_ES)
+    done = train("--tyre", "2", "--layout", "fwd", "--out", str(again), *TINY_SAC, *TINY_ES, *ONE)
     assert done.returncode == 0, done.stderr[-3000:]
     for stage in ("sac/best", "driver"):
         first = torch.load(out / stage / "policy.pt", weights_only=True)
@@ -73,10 +76,10 @@ def test_the_command_is_deterministic(tiny_run, tmp_path):
 
 def test_resume_of_a_finished_run_says_so(tiny_run):
     out, _ = tiny_run
-    again = train("--tyre", "2", "--layout", "fwd", "--out", str(out), "--resume", *TINY_SAC, *TINY_ES)
+    again = train("--tyre", "2", "--layout", "fwd", "--out", str(out), "--resume", *TINY_SAC, *TINY_ES, *ONE)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "stage sac: already done" in again.stdout and "stage es: already done" in again.stdout
-    refused = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES)
+    refused = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES, *ONE)
     assert refused.returncode == 2 and "--resume" in refused.stderr
 
 
@@ -88,13 +91,13 @@ def test_resume_continues_the_stage_it_reached(tmp_path):
     # like a kill after the SAC checkpoint: a larger budget continues SAC, then runs ES
     longer = [*TINY_SAC]
     longer[1] = longer[-1] = "600"
-    resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES)
+    resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES, *ONE)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming" in resumed.stdout and "at 400 steps" in resumed.stdout
     state = json.loads((out / "pipeline.json").read_text())
     assert state["stages"]["sac"]["env_steps"] == 600 and state["stages"]["es"]["iterations"] == 2
     more = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer,
-                 *TINY_ES[:1], "3", *TINY_ES[2:])
+                 *TINY_ES[:1], "3", *TINY_ES[2:], *ONE)
     assert more.returncode == 0, more.stderr[-3000:]
     assert "stage sac: already done" in more.stdout and "resuming" in more.stdout
     rows = (out / "es" / "es.csv").read_text().splitlines()
@@ -106,7 +109,7 @@ def test_sac_stage_trains_on_while_its_actor_does_not_finish(tmp_path):
     # 200 steps: the actor never finishes, so SAC goes on 200 steps at a time up to max_timesteps, then ES runs
     out = tmp_path / "run"
     args = ["--tyre", "1", "--layout", "awd", "--out", str(out), *TINY_SAC[2:-2], "--timesteps", "200",
-            "--max-timesteps", "600", "--extend-steps", "200", *TINY_ES]
+            "--max-timesteps", "600", "--extend-steps", "200", *TINY_ES, *ONE]
     done = train(*args)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("training on to") == 2, done.stdout
@@ -167,7 +170,7 @@ def test_export_ships_both_stages_of_a_from_scratch_run(tiny_run, tmp_path):
     assert written == [tmp_path / "models" / "sac-es" / "tyre2_fwd", tmp_path / "models" / "tyre2_fwd"]
     es_meta = json.loads((written[0] / "meta.json").read_text())
     sac_meta = json.loads((written[1] / "meta.json").read_text())
-    assert es_meta["command"] == sac_meta["command"] == "python train.py --tyre 2 --layout fwd"
+    assert es_meta["command"] == sac_meta["command"] == "python train.py --tyre 2 --layout fwd --candidates 1"
     assert sac_meta["variant"] == "sac" and es_meta["variant"] == "sac-es"
     assert agents.SACDriver(written[1]).config.layout == "fwd"
 
@@ -200,3 +203,110 @@ def test_results_print_dnf_with_the_reason():
 
     assert format_result({"time": math.nan, "gap_percent": math.nan, "termination": "off_road"}) == "DNF (off_road)"
     assert format_result({"time": 7.0, "gap_percent": 1.234, "termination": "finished"}) == "7.000 s (+1.23 %)"
+
+
+@pytest.fixture(scope="module")
+def two_candidates(tmp_path_factory):
+    out = tmp_path_factory.mktemp("candidates") / "run"
+    done = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), *TINY_SAC, *TINY_ES,
+                 *TINY_SCREEN)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return out, done
+
+
+def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates, tmp_path):
+    import torch
+
+    from agents.pipeline import Selection, screen
+
+    out, done = two_candidates
+    state = json.loads((out / "pipeline.json").read_text())
+    # run seed 1 with two candidates: seeds 2 and 3, each in its own folder, each paused after one ES iteration
+    assert sorted(state["candidates"]) == ["seed2", "seed3"] and "screen:" in done.stdout
+    selection = Selection(candidates=2, screen_iterations=1, screen_window=1)
+    scores = {name: screen(out / name, selection) for name in ("seed2", "seed3")}
+    kept, other = state["kept"], ({"seed2", "seed3"} - {state["kept"]}).pop()
+
+    def key(s):
+        return (math.inf if s["time"] is None else s["time"], s["es_cost"], s["seed"])
+
+    assert key(scores[kept]) < key(scores[other])
+    rows = (out / other / "es" / "es.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1"]  # the other one stopped at the screen
+    assert not (out / other / "driver").exists()
+    meta = json.loads((out / "driver" / "meta.json").read_text())
+    assert meta["command"] == "python train.py --tyre 2 --layout fwd --seed 1 --screen-iterations 1 --screen-window 1"
+    assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es"}
+    assert meta["stages"]["es"]["iterations"] == 2
+    # the budget holds the other candidate's work up to the screen: its SAC stage and its first ES iteration
+    assert meta["stages"]["screen"]["cpu_seconds"] == pytest.approx(scores[other]["cpu_seconds"], abs=0.1)
+    other_sac = json.loads((out / other / "pipeline.json").read_text())["stages"]["sac"]
+    assert meta["stages"]["screen"]["episodes"] == other_sac["episodes"] + 1 * 4 * 3  # + 1 iteration x pop x starts
+    assert meta["stages"]["screen"]["env_steps"] > other_sac["env_steps"] == 400
+    assert meta["cpu_seconds"] == pytest.approx(sum(s["cpu_seconds"] for s in meta["stages"].values()), abs=0.3)
+    # the kept candidate, paused at the screen and resumed, ends exactly like one uninterrupted run of its seed
+    alone = tmp_path / "alone"
+    single = train("--tyre", "2", "--layout", "fwd", "--seed", str(meta["kept_seed"]), "--out", str(alone),
+                   *TINY_SAC, *TINY_ES, *ONE)
+    assert single.returncode == 0, single.stderr[-3000:]
+    with np.load(alone / "es" / "es_state.npz") as first, np.load(out / kept / "es" / "es_state.npz") as second:
+        assert all(np.array_equal(first[k], second[k]) for k in ("theta", "m", "v", "t", "iteration"))
+    a = torch.load(alone / "driver" / "policy.pt", weights_only=True)
+    b = torch.load(out / "driver" / "policy.pt", weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    again = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), "--resume", *TINY_SAC,
+                  *TINY_ES, *TINY_SCREEN)
+    assert again.returncode == 0 and "already at the screen" in again.stdout, again.stdout[-3000:]
+    assert "stage es: already done" in again.stdout
+
+
+def test_export_ships_the_kept_candidate(two_candidates, tmp_path):
+    import shutil
+
+    from agents.export import export
+
+    tiny, _ = two_candidates
+    out = tmp_path / "run"
+    shutil.copytree(tiny, out)
+    state = json.loads((out / "pipeline.json").read_text())
+    state["driver"]["result"]["termination"] = "finished"  # as if it had finished, to ship
+    (out / "pipeline.json").write_text(json.dumps(state))
+    es_folder, sac_folder = export(out, models=tmp_path / "models")
+    kept = out / state["kept"]
+    assert (sac_folder / "policy.pt").read_bytes() == (kept / "sac" / "best" / "policy.pt").read_bytes()
+    assert (es_folder / "es.csv").read_bytes() == (kept / "es" / "es.csv").read_bytes()
+
+
+def test_the_screen_reads_the_window_before_it(tmp_path):
+    from agents.pipeline import Selection, screen
+
+    folder = tmp_path / "cand"
+    (folder / "es").mkdir(parents=True)
+    (folder / "pipeline.json").write_text(json.dumps({"seed": 5, "stages": {
+        "sac": {"cpu_seconds": 10.0, "wall_seconds": 20.0, "env_steps": 100, "episodes": 4},
+        "es": {"iterations": 40, "env_steps": 50, "episodes": 6}}}))
+    header = "iteration,time,gap_percent,finish_rate,exit_speed_kmh,max_drift_deg,termination,es_cost,es_finished,"
+    lines = [header + "wall_s,cpu_s"]
+    for it, time_, term in ((10, 9.0, "finished"), (20, 8.0, "finished"), (30, 7.5, "off_road"),
+                            (40, 7.0, "finished")):
+        lines.append(f"{it},{time_},1,1,60,5,{term},{it / 10},1,{it},{it / 2}")
+    (folder / "es" / "es.csv").write_text("\n".join(lines) + "\n")
+    result = screen(folder, Selection(2, 40, 30))  # iterations 20, 30 (DNF), 40: median of 8, inf, 7
+    assert result["time"] == 8.0 and result["es_cost"] == 3.0 and result["seed"] == 5
+    assert result["cpu_seconds"] == 10.0 + 20.0 and result["env_steps"] == 150  # SAC + ES up to the screen
+    assert screen(folder, Selection(2, 40, 20))["time"] is None  # iterations 30 (DNF) and 40: half DNF
+    assert screen(folder, Selection(2, 30, 10))["env_steps"] is None  # ES ran past the screen: not recorded
+    with pytest.raises(ValueError, match="no ES evaluation at iteration 35"):
+        screen(folder, Selection(2, 35, 10))
+
+
+def test_bad_candidate_settings_are_clear_errors(tmp_path):
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--candidates", "0")
+    assert bad.returncode == 2 and "candidates must be an integer >= 1" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--es-iterations", "200")
+    assert bad.returncode == 2 and "screen_iterations (300) must be below the ES iterations (200)" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--screen-iterations", "305")
+    assert bad.returncode == 2 and "multiple of the ES eval_every" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--stage", "sac",
+                "--candidates", "3")
+    assert bad.returncode == 2 and "needs the whole pipeline" in bad.stderr

@@ -10,13 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.pipeline import run_name
+from agents.pipeline import kept_folder, run_name
 from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
+SCREEN = "--screen-iterations 1 --screen-window 1"  # each run: two candidates, screened after one ES iteration
 TINY = ("--timesteps 300 --max-timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 "
-        "--eval-starts 1 --es-iterations 1 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 "
-        "--es-starts 2")
+        "--eval-starts 1 --es-iterations 2 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 "
+        f"--es-starts 2 {SCREEN}")
 
 
 def sweep(tmp_path, *extra):
@@ -38,10 +39,12 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
         assert r["cpu_seconds"] > 0 and 0.0 <= r["robust_finish_rate"] <= 1.0
         meta = json.loads((Path(r["run"]) / "driver" / "meta.json").read_text())
         expected = "python train.py --tyre 2 --layout fwd" + (f" --seed {r['seed']}" if r["seed"] else "")
-        assert meta["command"] == expected and meta["seed"] == r["seed"]
+        assert meta["command"] == f"{expected} {SCREEN}" and meta["seed"] == r["seed"]
+        assert meta["kept_seed"] in (2 * r["seed"], 2 * r["seed"] + 1)  # the candidates of run seed s: 2s, 2s+1
     assert (tmp_path / "runs" / "tyre2_fwd").is_dir() and (tmp_path / "runs" / "tyre2_fwd_seed1").is_dir()
     # two seeds are two different runs
-    a, b = (np.load(Path(r["run"]) / "es" / "es_state.npz")["theta"] for r in rows)
+    a, b = (np.load(kept_folder(Path(r["run"]), json.loads((Path(r["run"]) / "pipeline.json").read_text()))
+                    / "es" / "es_state.npz")["theta"] for r in rows)
     assert not np.array_equal(a, b)
     stamp = (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns
     again = sweep(tmp_path)

@@ -25,3 +25,17 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
     assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
     # a cell without leaderboard or grip results says so instead of inventing a number
     assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith("| - | - | - | - |")
+
+
+def test_a_run_of_candidates_is_drawn_from_its_kept_one_after_the_others_screen(tmp_path):
+    from eval.training_report import curve
+
+    run = tmp_path / "tyre2_fwd"
+    (run / "seed1" / "sac").mkdir(parents=True)
+    (run / "seed1" / "es").mkdir()
+    (run / "pipeline.json").write_text(json.dumps({"kept": "seed1", "stages": {"screen": {"cpu_seconds": 600.0}}}))
+    (run / "seed1" / "sac" / "eval.csv").write_text("time,gap_percent,finish_rate,cpu_s\n8.0,5.0,1.0,300\n")
+    (run / "seed1" / "es" / "es.csv").write_text("time,gap_percent,finish_rate,cpu_s\n7.8,3.0,1.0,120\n")
+    points = curve(run)
+    # 10 min of the other candidate first, then the kept one's SAC (5 min) and ES (2 min more)
+    assert [p["cpu_min"] for p in points] == [15.0, 17.0] and [p["kept_gap"] for p in points] == [5.0, 3.0]
