@@ -298,8 +298,9 @@ def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str
         done = state["stages"].get("es")
         target = es.iterations if stop_es_at is None else min(stop_es_at, es.iterations)
         if done and done.get("iterations", 0) >= target:
-            log(f"stage es: already {'done' if target == es.iterations else 'at the screen'} "
-                f"({done['iterations']} iterations, {format_result(done['best'])})")
+            where = ("done" if target == es.iterations else
+                     "at the screen" if done["iterations"] == target else "past the screen")
+            log(f"stage es: already {where} ({done['iterations']} iterations, {format_result(done['best'])})")
         else:
             started = time.time()
             again = resume and (folder / CHECKPOINT).exists()

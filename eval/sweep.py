@@ -35,7 +35,7 @@ from uturn_env.files import write_atomic
 
 RUNS = Path("runs")
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
-              "command", "run")
+              "command", "run", "candidates")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -99,7 +99,21 @@ def row_of(run_dir: Path) -> dict[str, Any]:
     return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
             "gap_pct": float(gap) if finished and gap is not None else math.nan, "finished": finished,
             "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
-            "wall_seconds": meta["wall_seconds"], "command": meta["command"], "run": str(run_dir)}
+            "wall_seconds": meta["wall_seconds"], "command": meta["command"], "run": str(run_dir),
+            "candidates": candidate_rows(run_dir, state)}
+
+
+def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]:
+    """A run's candidates (``agents.pipeline.Selection``): seed, screen time (None: DNF), whether kept, and the gap
+    of its own driver where it ran to the end (the kept one; others only if run to the end elsewhere first)."""
+    rows = []
+    for name, screened in (state.get("candidates") or {}).items():
+        inner = Path(run_dir) / name / STATE
+        result = (json.loads(inner.read_text()).get("driver") or {}).get("result") or {} if inner.exists() else {}
+        gap = result.get("gap_percent") if result.get("termination") == "finished" else None
+        rows.append({"seed": screened["seed"], "screen_time": screened["time"], "kept": name == state.get("kept"),
+                     "gap_pct": None if gap is None else float(gap), "ran_to_end": bool(result)})
+    return rows
 
 
 def run_order(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path) -> list[tuple[int, str, int]]:
@@ -214,13 +228,31 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
         lines += ["", f"Across cells: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI "
                       f"[{_gap(iqm[1])}, {_gap(iqm[2])}] %, rliable), {len(rows)} runs in {len(cells)} cells"
                       + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
-    lines += ["", "| cell | seed | gap [%] | robustness set | CPU-min | wall-min | run |",
-              "|---|---:|---:|---:|---:|---:|---|"]
+    lines += ["", "Candidates: each candidate's seed and screen time (median nominal time of its evaluations before "
+                  "the screen, `agents.pipeline.Selection`), the kept one in bold, and in brackets the gap of a "
+                  "candidate's own driver where it ran to the end (the kept one; another only where it had been run "
+                  "to the end on its own before).", "",
+              "| cell | seed | gap [%] | robustness set | CPU-min | wall-min | candidates: screen [s] (gap [%]) "
+              "| run |",
+              "|---|---:|---:|---:|---:|---:|---|---|"]
     for r in rows:
         gap = f"{r['gap_pct']:+.2f}" if math.isfinite(r["gap_pct"]) else "DNF"
         lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {gap} | {100 * r['robust_finish_rate']:.0f} % | "
-                     f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | {r['run']} |")
+                     f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | "
+                     f"{_candidates_text(r.get('candidates') or [])} | {r['run']} |")
     return "\n".join(lines) + "\n"
+
+
+def _candidates_text(candidates: Sequence[dict[str, Any]]) -> str:
+    if not candidates:
+        return "-"
+    parts = []
+    for c in candidates:
+        screen = "DNF" if c["screen_time"] is None else f"{c['screen_time']:.3f}"
+        end = f" ({_gap(c['gap_pct'])})" if c["gap_pct"] is not None else " (DNF)" if c["ran_to_end"] else ""
+        text = f"seed {c['seed']}: {screen}{end}"
+        parts.append(f"**{text}**" if c["kept"] else text)
+    return ", ".join(parts)
 
 
 def _gap(value: float) -> str:

@@ -170,6 +170,32 @@ def test_every_shipped_default_driver_was_made_by_the_one_command():
     assert MADE_BY_COMMAND == SHIPPED_ES
 
 
+#: Default drivers made by the one command before it screened two candidates (``--candidates 1`` then, the only
+#: pipeline): cell -> why it is still shipped. The test below fails for them until they are made again, and for
+#: any other cell whose driver was not made with today's default candidates.
+MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {
+    cell: "made with one candidate, before the screen was the default; not re-made yet"
+    for cell in [(1, "fwd"), (1, "rwd"), (3, "awd"), (3, "fwd"), (4, "fwd"), (4, "rwd")]
+}
+
+
+@pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
+def test_shipped_default_driver_was_made_with_the_default_candidates(tyre, layout):
+    from dataclasses import asdict
+
+    from agents.pipeline import Selection
+
+    meta = _meta(tyre, layout)
+    made = meta.get("selection", {"candidates": 1})  # a driver of before the screen: one candidate
+    if (tyre, layout) in MADE_WITH_ONE_CANDIDATE:
+        assert made == {"candidates": 1}
+        pytest.xfail(MADE_WITH_ONE_CANDIDATE[tyre, layout])
+    assert made == asdict(Selection())
+    kept = meta["candidates"][meta["kept"]]
+    assert kept["seed"] == meta["kept_seed"] and kept["seed"] in Selection().seeds(meta["seed"])
+    assert all(kept["time"] <= c["time"] for c in meta["candidates"].values() if c["time"] is not None)
+
+
 #: One-command drivers shipped although they miss the 100 % robustness target (the issue: ship the robust driver as
 #: the default and report the trade-off): cell -> (runs of the robustness set it may leave unfinished, why). The
 #: test fails when such a driver does worse, and when it finishes every run (then the entry goes).
@@ -188,7 +214,8 @@ def test_shipped_default_driver_is_what_the_one_command_made_and_is_robust(tyre,
     meta = _meta(tyre, layout)
     seed = meta["seed"]
     assert meta["command"] == f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
-    assert set(meta["stages"]) == {"sac", "es"} and meta["cpu_seconds"] <= 3600  # the issue's budget
+    # the stages of the kept candidate, and the other candidates' work up to the screen (agents.pipeline)
+    assert set(meta["stages"]) in ({"sac", "es"}, {"screen", "sac", "es"}) and meta["cpu_seconds"] <= 3600
     assert meta["cpu_seconds"] == pytest.approx(sum(s["cpu_seconds"] for s in meta["stages"].values()), abs=1.0)
     sac = _meta(tyre, layout, "sac")  # the SAC-stage actor of the same run ships beside it
     assert sac["command"] == meta["command"] and sac["git_commit"] == meta["git_commit"]

@@ -41,6 +41,9 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
         expected = "python train.py --tyre 2 --layout fwd" + (f" --seed {r['seed']}" if r["seed"] else "")
         assert meta["command"] == f"{expected} {SCREEN}" and meta["seed"] == r["seed"]
         assert meta["kept_seed"] in (2 * r["seed"], 2 * r["seed"] + 1)  # the candidates of run seed s: 2s, 2s+1
+        assert [c["seed"] for c in r["candidates"]] == [2 * r["seed"], 2 * r["seed"] + 1]
+        kept = [c for c in r["candidates"] if c["kept"]]
+        assert [c["seed"] for c in kept] == [meta["kept_seed"]] and kept[0]["ran_to_end"]
     assert (tmp_path / "runs" / "tyre2_fwd").is_dir() and (tmp_path / "runs" / "tyre2_fwd_seed1").is_dir()
     # two seeds are two different runs
     a, b = (np.load(kept_folder(Path(r["run"]), json.loads((Path(r["run"]) / "pipeline.json").read_text()))
@@ -51,7 +54,9 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns == stamp  # not redone
     assert json.loads((tmp_path / "results" / "seeds.json").read_text()) == rows
-    assert "| 2-fwd | 0, 1 |" in (tmp_path / "results" / "seeds.md").read_text()
+    table = (tmp_path / "results" / "seeds.md").read_text()
+    kept = next(c for c in rows[0]["candidates"] if c["kept"])["seed"]
+    assert "| 2-fwd | 0, 1 |" in table and f"**seed {kept}: " in table  # the kept candidate in bold
 
 
 def test_seed_parsing():
