@@ -175,7 +175,7 @@ def test_every_shipped_default_driver_was_made_by_the_one_command():
 #: any other cell whose driver was not made with today's default candidates.
 MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {
     cell: "made with one candidate, before the screen was the default; not re-made yet"
-    for cell in [(1, "fwd"), (3, "fwd"), (4, "fwd"), (4, "rwd")]
+    for cell in [(3, "fwd"), (4, "fwd"), (4, "rwd")]
 }
 
 
