@@ -174,8 +174,6 @@ def test_every_shipped_default_driver_was_made_by_the_one_command():
 #: pipeline): cell -> why it is still shipped. The test below fails for them until they are made again, and for
 #: any other cell whose driver was not made with today's default candidates.
 MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {
-    **{cell: "made with one candidate, before the screen was the default; not re-made yet"
-       for cell in [(3, "fwd"), (4, "rwd")]},
     # the rule: the robust driver is the default; the faster one is reported (results/seeds.md)
     (4, "fwd"): "the two-candidate command kept seed 1 (+1.30 %) but it finishes 47/50 robustness runs; seed 0 "
                 "(this driver, the first candidate of the same command, 50/50) stays the default",
