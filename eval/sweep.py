@@ -34,6 +34,7 @@ from eval.leaderboard import RESULTS, parse_cells
 from uturn_env.files import write_atomic
 
 RUNS = Path("runs")
+SINGLES = f"*/seed*/{STATE}"  # the candidates of the runs (agents.pipeline.Selection), each a single run
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
               "command", "run", "candidates")
 
@@ -150,10 +151,12 @@ def sweep(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path, ad
     return rows
 
 
-def collect(runs: Path, cells: Sequence[tuple[int, str]] | None = None) -> list[dict[str, Any]]:
-    """The rows of every finished pipeline run under ``runs`` (optionally only some cells), sorted."""
+def collect(runs: Path, cells: Sequence[tuple[int, str]] | None = None,
+            pattern: str = f"*/{STATE}") -> list[dict[str, Any]]:
+    """The rows of every finished pipeline run under ``runs`` (optionally only some cells), sorted; with
+    ``pattern=SINGLES`` those of the candidates inside them that ran to the end (single runs of one seed)."""
     rows = []
-    for state_file in sorted(Path(runs).glob(f"*/{STATE}")):
+    for state_file in sorted(Path(runs).glob(pattern)):
         state = json.loads(state_file.read_text())
         if "driver" not in state or state.get("command") is None:
             continue  # unfinished, or not a from-scratch pipeline run
@@ -202,7 +205,7 @@ def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float
     return float(point["gap"][0]), low, high
 
 
-def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
+def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]] = ()) -> str:
     lines = ["# Seeds: the training pipeline over seeds", "",
              "Written by `python -m eval.sweep` from every finished pipeline run of the cells and seeds asked for "
              "(each made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray task of the "
@@ -210,7 +213,17 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
              "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
              "the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): worse than "
              "every finished run, never dropped.", "",
-             "| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
+             *_summary(rows), *_run_table(rows)]
+    if singles:
+        lines += ["", "## Single candidates over seeds", "",
+                  "The candidates inside those runs that ran to the end (the kept ones, and others run to the end on "
+                  "their own before the screen was the default), each a single run: `python train.py --tyre T "
+                  "--layout L --seed k --candidates 1`. The spread the screen picks from.", "", *_summary(singles)]
+    return "\n".join(lines) + "\n"
+
+
+def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
+    lines = ["| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     cells = sorted({(r["tyre"], r["layout"]) for r in rows})
     for tyre, layout in cells:
@@ -228,7 +241,11 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
         lines += ["", f"Across cells: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI "
                       f"[{_gap(iqm[1])}, {_gap(iqm[2])}] %, rliable), {len(rows)} runs in {len(cells)} cells"
                       + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
-    lines += ["", "Candidates: each candidate's seed and screen time (median nominal time of its evaluations before "
+    return lines
+
+
+def _run_table(rows: Sequence[dict[str, Any]]) -> list[str]:
+    lines = ["", "Candidates: each candidate's seed and screen time (median nominal time of its evaluations before "
                   "the screen, `agents.pipeline.Selection`), the kept one in bold, and in brackets the gap of a "
                   "candidate's own driver where it ran to the end (the kept one; another only where it had been run "
                   "to the end on its own before).", "",
@@ -240,7 +257,7 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
         lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {gap} | {100 * r['robust_finish_rate']:.0f} % | "
                      f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | "
                      f"{_candidates_text(r.get('candidates') or [])} | {r['run']} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _candidates_text(candidates: Sequence[dict[str, Any]]) -> str:
@@ -259,11 +276,11 @@ def _gap(value: float) -> str:
     return f"{value:+.2f}" if math.isfinite(value) else "DNF"
 
 
-def write_tables(rows: Sequence[dict[str, Any]], out: Path) -> None:
+def write_tables(rows: Sequence[dict[str, Any]], out: Path, singles: Sequence[dict[str, Any]] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "seeds.json", json.dumps([{k: r[k] for k in ROW_FIELDS} for r in rows], indent=2,
                                                 default=float))
-    write_atomic(out / "seeds.md", to_markdown(rows))
+    write_atomic(out / "seeds.md", to_markdown(rows, singles))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -290,8 +307,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.report_only:
         sweep(cells, seeds, args.runs, args.address, shlex.split(args.train_args))
     rows = [r for r in collect(args.runs, cells) if r["seed"] in seeds]
-    write_tables(rows, args.out)
-    print(to_markdown(rows))
+    singles = collect(args.runs, cells, SINGLES)
+    write_tables(rows, args.out, singles)
+    print(to_markdown(rows, singles))
     return 0
 
 

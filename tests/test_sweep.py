@@ -57,6 +57,19 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     table = (tmp_path / "results" / "seeds.md").read_text()
     kept = next(c for c in rows[0]["candidates"] if c["kept"])["seed"]
     assert "| 2-fwd | 0, 1 |" in table and f"**seed {kept}: " in table  # the kept candidate in bold
+    # the single runs inside: here the kept candidates (the others stopped at the screen)
+    from eval.sweep import SINGLES, collect
+
+    singles = collect(tmp_path / "runs", None, SINGLES)
+    assert sorted(r["seed"] for r in singles) == sorted(meta_seed(r) for r in rows)
+    assert all(r["command"].endswith("--candidates 1") for r in singles)
+    seeds_text = ", ".join(str(s) for s in sorted(r["seed"] for r in singles))
+    assert "## Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
+
+
+def meta_seed(row):
+    """The kept candidate's seed of a sweep row."""
+    return next(c["seed"] for c in row["candidates"] if c["kept"])
 
 
 def test_seed_parsing():
