@@ -227,9 +227,10 @@ def screen(folder: Path, selection: Selection) -> dict[str, Any]:
     import csv
 
     state = _read_state(folder)
-    rows = [r for r in csv.DictReader((folder / "es" / "es.csv").open())
-            if selection.screen_iterations - selection.screen_window < int(r["iteration"])
-            <= selection.screen_iterations]
+    with (folder / "es" / "es.csv").open() as history:
+        rows = [r for r in csv.DictReader(history)
+                if selection.screen_iterations - selection.screen_window < int(r["iteration"])
+                <= selection.screen_iterations]
     at = [r for r in rows if int(r["iteration"]) == selection.screen_iterations]
     if not at:
         raise ValueError(f"{folder}: no ES evaluation at iteration {selection.screen_iterations} in es/es.csv")

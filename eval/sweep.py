@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.pipeline import DRIVER, STATE, run_name
+from agents.pipeline import DRIVER, STATE, kept_folder, run_name
 from eval.leaderboard import RESULTS, parse_cells
 from uturn_env.files import write_atomic
 
@@ -84,7 +84,8 @@ def row_of(run_dir: Path) -> dict[str, Any]:
 
     state = json.loads((run_dir / STATE).read_text())
     meta = state["driver"]
-    cached = run_dir / "robustness.json"
+    # a run of candidates drives its kept candidate's weights: one cache for both rows (run and single)
+    cached = kept_folder(run_dir, state) / "robustness.json"
     if cached.exists():
         robust = json.loads(cached.read_text())
     else:
