@@ -176,7 +176,9 @@ class ESConfig:
     ``model_pool`` models sampled inside the envelope (fixed per run seed; ``models_per_iteration`` of them per
     iteration, as few batched rollouts are cheaper than many), with sensor noise. The evaluations
     that pick the kept actor then use ``eval_starts`` validation cases drawn from the test envelope (other seeds
-    than the leaderboard's). The first
+    than the leaderboard's); with ``eval_corners`` also the 8 corners of the *training* envelope's model box (a
+    little wider than the test box) from the Table 3 start with sensor noise, the extremes where a fast driver
+    leaves the road first. The first
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
     faster progress from a slow actor); the robust starts come after."""
 
@@ -194,6 +196,7 @@ class ESConfig:
     models_per_iteration: int = 2
     nominal_starts: int = 1
     plain_iterations: int = 1200
+    eval_corners: bool = False
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -213,6 +216,9 @@ class ESConfig:
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
+        for name in ("robust", "eval_corners"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         self.training_envelope()
 
     def training_envelope(self) -> Envelope:
@@ -227,12 +233,18 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
     return [envelope.sample_model(np.random.default_rng([seed, 23, j])) for j in range(count)]
 
 
-def validation_cases(count: int, envelope: Envelope = ENVELOPE) -> list[Case]:
+def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelope | None = None) -> list[Case]:
     """The cases that pick the kept actor of a robust run: models, wide starts and sensor noise drawn from the
     *test* envelope (``uturn_env.robustness.ENVELOPE``, what the drivers are scored on) with seeds 1000 + k; the
-    leaderboard's robustness set uses other seeds, the training draws from the wider training envelope."""
-    return [Case("validation", envelope.sample_model(np.random.default_rng([1000 + k, 29])), 1000 + k,
-                 envelope.start_options(), envelope.obs_noise) for k in range(count)]
+    leaderboard's robustness set uses other seeds, the training draws from the wider training envelope. With
+    ``corners`` (an envelope), also the 8 corners of its model box from the Table 3 start with its sensor noise
+    (seeds 2000 + k)."""
+    cases = [Case("validation", envelope.sample_model(np.random.default_rng([1000 + k, 29])), 1000 + k,
+                  envelope.start_options(), envelope.obs_noise) for k in range(count)]
+    if corners is not None:
+        cases += [Case("validation-corner", model, 2000 + k, None, corners.obs_noise)
+                  for k, model in enumerate(corners.corners())]
+    return cases
 
 
 def iteration_starts(rng: np.random.Generator, config: ESConfig, iteration: int = 0) -> list[tuple[int, int]]:
@@ -344,7 +356,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     envelope = es.training_envelope()
     env_kwargs = config_sac.env_kwargs()
     pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
-    cases = validation_cases(es.eval_starts) if es.robust else None
+    cases = validation_cases(es.eval_starts, corners=envelope if es.eval_corners else None) if es.robust else None
     vecs: dict[tuple[int, int], UTurnVectorEnv] = {}
 
     def vec_for(model: int, starts: int) -> UTurnVectorEnv:

@@ -332,3 +332,22 @@ def test_robust_iterations_mix_the_nominal_start_with_envelope_models():
     assert training_models(TRAINING_ENVELOPE, 3, seed=1) != training_models(TRAINING_ENVELOPE, 3, seed=0)
     with pytest.raises(ValueError, match="nominal_starts must be"):
         ESConfig(starts=2, nominal_starts=3).check()
+
+
+def test_validation_can_add_the_training_boxs_corners():
+    from agents.finetune import TRAINING_ENVELOPE, ESConfig, validation_cases
+
+    plain = validation_cases(20)
+    with_corners = validation_cases(20, corners=TRAINING_ENVELOPE)
+    assert with_corners[:20] == plain and len(with_corners) == 28
+    corners = with_corners[20:]
+    # the 2^3 sign combinations of mass / inertia +-12 %, D +-6 %, from the Table 3 start with the box's sensor noise
+    signs = {(round((c.model.mass_scale - 1) / 0.12), round((c.model.inertia_scale - 1) / 0.12),
+              round((c.model.friction_scale - 1) / 0.06)) for c in corners}
+    assert signs == {(m, i, d) for m in (-1, 1) for i in (-1, 1) for d in (-1, 1)}
+    for c in corners:
+        assert abs(abs(c.model.mass_scale - 1) - 0.12) < 1e-12 and abs(abs(c.model.friction_scale - 1) - 0.06) < 1e-12
+        assert c.options is None and c.obs_noise == 0.01
+    assert len({c.seed for c in with_corners}) == 28  # no seed shared with the drawn cases
+    with pytest.raises(ValueError, match="eval_corners must be true or false"):
+        ESConfig(eval_corners=1).check()  # type: ignore[arg-type]
