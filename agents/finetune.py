@@ -178,7 +178,9 @@ class ESConfig:
     that pick the kept actor then use ``eval_starts`` validation cases drawn from the test envelope (other seeds
     than the leaderboard's); with ``eval_corners`` also the 8 corners of the *training* envelope's model box (a
     little wider than the test box) from the Table 3 start with sensor noise, the extremes where a fast driver
-    leaves the road first. The first
+    leaves the road first. With ``ramp_iterations`` > 0 the robust starts widen gradually: over the first
+    ``ramp_iterations`` robust iterations the pool models' errors, the start box beyond ``RANDOM_START`` and the
+    sensor noise grow from nothing to the envelope's, in ten equal steps (:func:`ramp_stage`). The first
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
     faster progress from a slow actor); the robust starts come after."""
 
@@ -197,6 +199,7 @@ class ESConfig:
     nominal_starts: int = 1
     plain_iterations: int = 1200
     eval_corners: bool = False
+    ramp_iterations: int = 0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -210,9 +213,10 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        if isinstance(self.plain_iterations, bool) or not (isinstance(self.plain_iterations, int)
-                                                           and self.plain_iterations >= 0):
-            raise ValueError(f"plain_iterations must be an integer >= 0, got {self.plain_iterations!r}")
+        for name in ("plain_iterations", "ramp_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
@@ -231,6 +235,30 @@ class ESConfig:
 def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbation]:
     """The pool of randomised training models of a run."""
     return [envelope.sample_model(np.random.default_rng([seed, 23, j])) for j in range(count)]
+
+
+RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
+
+
+def ramp_stage(config: ESConfig, iteration: int) -> float:
+    """The fraction of the envelope a robust iteration draws from: 1 without a ramp, else rising in
+    :data:`RAMP_STEPS` equal steps over the first ``ramp_iterations`` robust iterations (first step 1/RAMP_STEPS)."""
+    done = iteration - config.plain_iterations
+    if not config.ramp_iterations or done >= config.ramp_iterations:
+        return 1.0
+    return (math.floor(RAMP_STEPS * max(done, 0) / config.ramp_iterations) + 1) / RAMP_STEPS
+
+
+def scaled(envelope: Envelope, model: Perturbation, stage: float) -> tuple[Envelope, Perturbation]:
+    """The envelope and a pool model shrunk towards the nominal car and ``RANDOM_START`` by ``stage`` (0-1)."""
+    if stage == 1.0:
+        return envelope, model
+    box = Envelope(mass=envelope.mass * stage, yaw_inertia=envelope.yaw_inertia * stage,
+                   friction=envelope.friction * stage, start_scale=1 + stage * (envelope.start_scale - 1),
+                   obs_noise=envelope.obs_noise * stage)
+    return box, Perturbation(f"{model.name} x{stage:g}", mass_scale=1 + stage * (model.mass_scale - 1),
+                             friction_scale=1 + stage * (model.friction_scale - 1),
+                             inertia_scale=1 + stage * (model.inertia_scale - 1))
 
 
 def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelope | None = None) -> list[Case]:
@@ -357,13 +385,14 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     env_kwargs = config_sac.env_kwargs()
     pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
     cases = validation_cases(es.eval_starts, corners=envelope if es.eval_corners else None) if es.robust else None
-    vecs: dict[tuple[int, int], UTurnVectorEnv] = {}
+    vecs: dict[tuple[int, int, float], UTurnVectorEnv] = {}
 
-    def vec_for(model: int, starts: int) -> UTurnVectorEnv:
-        if (model, starts) not in vecs:
-            kwargs = {**env_kwargs, **pool[model].env_kwargs(tyre)} if model >= 0 else env_kwargs
-            vecs[model, starts] = UTurnVectorEnv(es.population * starts, **kwargs)
-        return vecs[model, starts]
+    def vec_for(model: int, starts: int, stage: float = 1.0) -> UTurnVectorEnv:
+        if (model, starts, stage) not in vecs:
+            kwargs = ({**env_kwargs, **scaled(envelope, pool[model], stage)[1].env_kwargs(tyre)} if model >= 0
+                      else env_kwargs)
+            vecs[model, starts, stage] = UTurnVectorEnv(es.population * starts, **kwargs)
+        return vecs[model, starts, stage]
 
     def evaluate_theta(vector_theta: np.ndarray) -> dict[str, Any]:
         actor_module.load_state_dict(vector.state_dict(vector_theta))
@@ -396,9 +425,11 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         finished = np.zeros((len(thetas), len(starts)), dtype=bool)
         for model in sorted({m for m, _ in starts}):
             index = [k for k, (m, _) in enumerate(starts) if m == model]
-            options = None if model == -1 else (RANDOM_START if model == -2 else envelope.start_options())
-            noise = envelope.obs_noise if model >= 0 else 0.0
-            vec = vec_for(model, len(index))
+            stage = ramp_stage(es, iteration) if model >= 0 else 1.0
+            box = scaled(envelope, pool[model], stage)[0] if model >= 0 else envelope
+            options = None if model == -1 else (RANDOM_START if model == -2 else box.start_options())
+            noise = box.obs_noise if model >= 0 else 0.0
+            vec = vec_for(model, len(index), stage)
             costs[:, index], finished[:, index] = population_costs(
                 vec, vector, thetas, [starts[k][1] for k in index], options=options,
                 obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched)

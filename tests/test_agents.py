@@ -351,3 +351,25 @@ def test_validation_can_add_the_training_boxs_corners():
     assert len({c.seed for c in with_corners}) == 28  # no seed shared with the drawn cases
     with pytest.raises(ValueError, match="eval_corners must be true or false"):
         ESConfig(eval_corners=1).check()  # type: ignore[arg-type]
+
+
+def test_a_ramp_widens_the_robust_starts_in_ten_steps():
+    from agents.finetune import TRAINING_ENVELOPE, ESConfig, ramp_stage, scaled
+    from uturn_env import RANDOM_START
+    from uturn_env.params import Perturbation
+
+    no_ramp = ESConfig(plain_iterations=1200)
+    assert {ramp_stage(no_ramp, i) for i in (1200, 1500, 2499)} == {1.0}
+    ramp = ESConfig(plain_iterations=1200, ramp_iterations=600)
+    # 600 robust iterations in 10 steps of 60: 0.1 from iteration 1200, 0.2 from 1260, ..., 1.0 from 1740 on
+    assert [ramp_stage(ramp, i) for i in (1200, 1259, 1260, 1739, 1740, 1799, 1800, 2400)] == \
+        [0.1, 0.1, 0.2, 0.9, 1.0, 1.0, 1.0, 1.0]
+    car = Perturbation("m", mass_scale=1.10, friction_scale=0.94, inertia_scale=0.88)
+    box, half = scaled(TRAINING_ENVELOPE, car, 0.5)
+    assert (half.mass_scale, half.friction_scale, half.inertia_scale) == pytest.approx((1.05, 0.97, 0.94))
+    assert box.obs_noise == pytest.approx(0.005) and box.friction == pytest.approx(0.03)
+    # the start box: RANDOM_START at stage 0, 2.2 x RANDOM_START at stage 1, 1.6 x halfway
+    assert box.start_options() == pytest.approx({k: 1.6 * v for k, v in RANDOM_START.items()})
+    assert scaled(TRAINING_ENVELOPE, car, 1.0) == (TRAINING_ENVELOPE, car)
+    with pytest.raises(ValueError, match="ramp_iterations must be an integer >= 0"):
+        ESConfig(ramp_iterations=-1).check()
