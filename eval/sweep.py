@@ -236,13 +236,31 @@ def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
         lo, hi = bootstrap_ci(gaps)
         lines.append(f"| {tyre}-{layout} | {seeds} | {_gap(float(np.median(gaps)))} | {_gap(min(gaps))} / "
                      f"{_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
-    iqm = iqm_with_ci(rows)
-    if iqm is not None:
-        dnf = sum(not math.isfinite(r["gap_pct"]) for r in rows)
-        lines += ["", f"Across cells: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI "
-                      f"[{_gap(iqm[1])}, {_gap(iqm[2])}] %, rliable), {len(rows)} runs in {len(cells)} cells"
-                      + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
+    counts = {cell: sum((r["tyre"], r["layout"]) == cell for r in rows) for cell in cells}
+    lines += [line for line in (_iqm_line("Across cells", rows, counts),) if line]
+    most = max(counts.values(), default=0)
+    if most > min(counts.values(), default=0):  # the IQM above uses only the first seeds of the cells with more
+        full = [r for r in rows if counts[(r["tyre"], r["layout"])] == most]
+        lines += [line for line in (_iqm_line(f"Across the cells with {most} seeds", full), ) if line]
     return lines
+
+
+def _iqm_line(label: str, rows: Sequence[dict[str, Any]], counts: dict[Any, int] | None = None) -> str:
+    """One sentence: the IQM of ``rows`` with its CI, how many runs in how many cells it is over (the same number
+    of seeds in every cell: the first ones where a cell has more, :func:`iqm_with_ci`)."""
+    iqm = iqm_with_ci(rows)
+    if iqm is None:
+        return ""
+    by_cell: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        by_cell.setdefault((r["tyre"], r["layout"]), []).append(r)
+    n = min(len(v) for v in by_cell.values())
+    used = [r for v in by_cell.values() for r in v[:n]]
+    dnf = sum(not math.isfinite(r["gap_pct"]) for r in used)
+    return (f"\n{label}: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI [{_gap(iqm[1])}, "
+            f"{_gap(iqm[2])}] %, rliable), {len(used)} runs in {len(by_cell)} cells ({n} seed{'s' if n > 1 else ''} "
+            f"each{': the first ones of cells with more' if len(used) < len(rows) else ''})"
+            + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else "."))
 
 
 def _run_table(rows: Sequence[dict[str, Any]]) -> list[str]:

@@ -99,6 +99,14 @@ def test_bootstrap_and_iqm_against_closed_forms():
     # and it stays in the IQM: 1..8 with the 8 not finished has the same middle half -> 4.5 (dropping it: 3.5)
     failed = [{**r, "gap_pct": math.nan} if r["gap_pct"] == 8.0 else r for r in rows]
     assert iqm_with_ci(failed, reps=200)[0] == pytest.approx(4.5)
+    # cells with unequal seed counts: across all cells the IQM uses each cell's first seed (gaps 1 and 5 -> 3.0),
+    # and a second sentence gives the cells with the most seeds (1, 2, 3, 10 -> middle half 2, 3 -> 2.5)
+    uneven = [{**rows[0], "seed": k, "gap_pct": v} for k, v in enumerate((1.0, 2.0, 3.0, 10.0))]
+    uneven += [{**rows[1], "seed": 0, "gap_pct": 5.0}]
+    text = to_markdown(uneven)
+    assert "Across cells: IQM of the gap +3.00 %" in text and "2 runs in 2 cells (1 seed each: the first" in text
+    assert "Across the cells with 4 seeds: IQM of the gap +2.50 %" in text and "4 runs in 1 cells (4 seeds" in text
+    assert "Across the cells with" not in to_markdown(rows)  # equal counts: one sentence
 
 
 def test_run_order_started_runs_first_then_seed_by_seed(tmp_path):
