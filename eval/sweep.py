@@ -184,6 +184,16 @@ def ranked_gap(row: dict[str, Any]) -> float:
     return float(row["gap_pct"]) if math.isfinite(row["gap_pct"]) else math.inf
 
 
+def equal_seeds(rows: Sequence[dict[str, Any]]) -> dict[tuple[int, str], list[dict[str, Any]]]:
+    """The rows by cell, each cell cut to the smallest number of seeds of any cell (its first rows): what the IQM
+    across cells is over."""
+    by_cell: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        by_cell.setdefault((r["tyre"], r["layout"]), []).append(r)
+    n = min((len(v) for v in by_cell.values()), default=0)
+    return {cell: v[:n] for cell, v in by_cell.items()}
+
+
 def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float, float, float] | None:
     """IQM of the gaps across cells and seeds and its 95 % stratified bootstrap CI (rliable); a run that did not
     finish counts as an infinite gap (:func:`ranked_gap`: it lands in the trimmed top quarter, or makes the IQM
@@ -191,13 +201,10 @@ def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float
     from rliable import library as rly
     from rliable import metrics
 
-    by_cell: dict[tuple[int, str], list[float]] = {}
-    for r in rows:
-        by_cell.setdefault((r["tyre"], r["layout"]), []).append(ranked_gap(r))
+    by_cell = equal_seeds(rows)
     if not by_cell:
         return None
-    n = min(len(v) for v in by_cell.values())
-    scores = np.array([v[:n] for v in by_cell.values()]).T  # (runs, tasks)
+    scores = np.array([[ranked_gap(r) for r in v] for v in by_cell.values()]).T  # (runs, tasks)
     with np.errstate(invalid="ignore"):  # replicates with an infinite IQM: their percentiles interpolate inf - inf
         point, interval = rly.get_interval_estimates({"gap": scores},
                                                      lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
@@ -237,30 +244,29 @@ def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
         lines.append(f"| {tyre}-{layout} | {seeds} | {_gap(float(np.median(gaps)))} | {_gap(min(gaps))} / "
                      f"{_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
     counts = {cell: sum((r["tyre"], r["layout"]) == cell for r in rows) for cell in cells}
-    lines += [line for line in (_iqm_line("Across cells", rows, counts),) if line]
+    lines += _iqm_line("Across cells", rows)
     most = max(counts.values(), default=0)
     if most > min(counts.values(), default=0):  # the IQM above uses only the first seeds of the cells with more
-        full = [r for r in rows if counts[(r["tyre"], r["layout"])] == most]
-        lines += [line for line in (_iqm_line(f"Across the cells with {most} seeds", full), ) if line]
+        lines += _iqm_line(f"Across the cells with {most} seeds",
+                           [r for r in rows if counts[(r["tyre"], r["layout"])] == most])
     return lines
 
 
-def _iqm_line(label: str, rows: Sequence[dict[str, Any]], counts: dict[Any, int] | None = None) -> str:
-    """One sentence: the IQM of ``rows`` with its CI, how many runs in how many cells it is over (the same number
-    of seeds in every cell: the first ones where a cell has more, :func:`iqm_with_ci`)."""
+def _iqm_line(label: str, rows: Sequence[dict[str, Any]]) -> list[str]:
+    """A blank line and one sentence: the IQM of ``rows`` with its CI and the runs it is over
+    (:func:`equal_seeds`); nothing without rows."""
     iqm = iqm_with_ci(rows)
     if iqm is None:
-        return ""
-    by_cell: dict[tuple[int, str], list[dict[str, Any]]] = {}
-    for r in rows:
-        by_cell.setdefault((r["tyre"], r["layout"]), []).append(r)
-    n = min(len(v) for v in by_cell.values())
-    used = [r for v in by_cell.values() for r in v[:n]]
+        return []
+    by_cell = equal_seeds(rows)
+    n = len(next(iter(by_cell.values())))
+    used = [r for v in by_cell.values() for r in v]
     dnf = sum(not math.isfinite(r["gap_pct"]) for r in used)
-    return (f"\n{label}: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI [{_gap(iqm[1])}, "
-            f"{_gap(iqm[2])}] %, rliable), {len(used)} runs in {len(by_cell)} cells ({n} seed{'s' if n > 1 else ''} "
-            f"each{': the first ones of cells with more' if len(used) < len(rows) else ''})"
-            + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else "."))
+    cut = ": the first ones of cells with more" if len(used) < len(rows) else ""
+    return ["", f"{label}: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI [{_gap(iqm[1])}, "
+                f"{_gap(iqm[2])}] %, rliable), {len(used)} runs in {len(by_cell)} cells "
+                f"({n} seed{'s' if n > 1 else ''} each{cut})"
+                + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
 
 
 def _run_table(rows: Sequence[dict[str, Any]]) -> list[str]:
