@@ -194,10 +194,14 @@ def equal_seeds(rows: Sequence[dict[str, Any]]) -> dict[tuple[int, str], list[di
     return {cell: v[:n] for cell, v in by_cell.items()}
 
 
-def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float, float, float] | None:
+def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000,
+                seed: int = 0) -> tuple[float, float, float] | None:
     """IQM of the gaps across cells and seeds and its 95 % stratified bootstrap CI (rliable); a run that did not
     finish counts as an infinite gap (:func:`ranked_gap`: it lands in the trimmed top quarter, or makes the IQM
-    infinite). Needs the same number of seeds in every cell (the smallest count is used)."""
+    infinite). Needs the same number of seeds in every cell (the smallest count is used). The bootstrap is seeded
+    by ``seed``, so the same rows give the same interval: rliable's stratified bootstrap draws its resamples from
+    NumPy's global generator (its ``random_state`` argument is ignored by the arch versions it runs on), so that
+    generator is seeded for the call and restored after it."""
     from rliable import library as rly
     from rliable import metrics
 
@@ -205,9 +209,14 @@ def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000) -> tuple[float
     if not by_cell:
         return None
     scores = np.array([[ranked_gap(r) for r in v] for v in by_cell.values()]).T  # (runs, tasks)
-    with np.errstate(invalid="ignore"):  # replicates with an infinite IQM: their percentiles interpolate inf - inf
-        point, interval = rly.get_interval_estimates({"gap": scores},
-                                                     lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with np.errstate(invalid="ignore"):  # replicates with an infinite IQM: percentiles interpolate inf - inf
+            point, interval = rly.get_interval_estimates({"gap": scores},
+                                                         lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps)
+    finally:
+        np.random.set_state(saved)
     bounds = [float(b) for b in interval["gap"][:, 0]]
     low, high = (math.inf if math.isnan(b) else b for b in bounds)  # nan only from inf - inf: the bound is infinite
     return float(point["gap"][0]), low, high
@@ -263,8 +272,10 @@ def _iqm_line(label: str, rows: Sequence[dict[str, Any]]) -> list[str]:
     used = [r for v in by_cell.values() for r in v]
     dnf = sum(not math.isfinite(r["gap_pct"]) for r in used)
     cut = ": the first ones of cells with more" if len(used) < len(rows) else ""
-    return ["", f"{label}: IQM of the gap {_gap(iqm[0])} % (95 % stratified bootstrap CI [{_gap(iqm[1])}, "
-                f"{_gap(iqm[2])}] %, rliable), {len(used)} runs in {len(by_cell)} cells "
+    # a stratified bootstrap resamples the runs within each cell: with one run per cell it has nothing to resample
+    ci = (f"95 % stratified bootstrap CI [{_gap(iqm[1])}, {_gap(iqm[2])}] %" if n > 1
+          else "no bootstrap CI: one run per cell")
+    return ["", f"{label}: IQM of the gap {_gap(iqm[0])} % ({ci}, rliable), {len(used)} runs in {len(by_cell)} cells "
                 f"({n} seed{'s' if n > 1 else ''} each{cut})"
                 + (f", {dnf} of them not finished (counted as an infinite gap)." if dnf else ".")]
 

@@ -91,6 +91,12 @@ def test_bootstrap_and_iqm_against_closed_forms():
             for k, v in enumerate(range(1, 9))]
     point, low, high = iqm_with_ci(rows, reps=200)
     assert point == pytest.approx(4.5) and low <= point <= high
+    # the interval is reproducible (the same rows give the same table) and the caller's global generator untouched
+    np.random.seed(5)
+    expected = np.random.random()
+    np.random.seed(5)
+    assert iqm_with_ci(rows, reps=200) == (point, low, high)
+    assert np.random.random() == expected
     dnf = [{**rows[0], "gap_pct": math.nan, "finished": False}]  # a cell whose only run did not finish
     assert "| 1-awd | 0 | DNF |" in to_markdown(dnf)
     # a run that did not finish is the worst run of its cell, not dropped: median of (1, 3, DNF) is 3, not 2
@@ -105,6 +111,7 @@ def test_bootstrap_and_iqm_against_closed_forms():
     uneven += [{**rows[1], "seed": 0, "gap_pct": 5.0}]
     text = to_markdown(uneven)
     assert "Across cells: IQM of the gap +3.00 %" in text and "2 runs in 2 cells (1 seed each: the first" in text
+    assert "+3.00 % (no bootstrap CI: one run per cell" in text  # nothing to resample within a cell
     assert "Across the cells with 4 seeds: IQM of the gap +2.50 %" in text and "4 runs in 1 cells (4 seeds" in text
     assert "Across the cells with" not in to_markdown(rows)  # equal counts: one sentence
 
