@@ -97,10 +97,38 @@ class Selection:
                        if getattr(self, f.name) != getattr(default, f.name))
 
 
-def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None) -> str:
-    """The one command that makes a shipped driver."""
+def _flag(name: str, value: Any) -> str:
+    """One ``train.py`` flag as agents.cli spells it (booleans ``--x`` / ``--no-x``, lists space-separated)."""
+    if isinstance(value, bool):
+        return f" --{'' if value else 'no-'}{name}"
+    if isinstance(value, (list, tuple)):
+        return f" --{name} " + " ".join(str(v) for v in value)
+    return f" --{name} {value}"
+
+
+def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None) -> str:
+    """The flags of the SAC and ES settings that differ from what ``python train.py`` uses without them (the
+    cell's defaults of agents/sac.toml, :class:`ESConfig`); the seeds are the run seed's, not flags."""
+    from .config import resolve
+
+    out = ""
+    if sac is not None:
+        default = resolve(sac.tyre, sac.layout, {"seed": sac.seed})
+        out += "".join(_flag(f.name.replace("_", "-"), getattr(sac, f.name)) for f in fields(sac)
+                       if getattr(sac, f.name) != getattr(default, f.name))
+    if es is not None:
+        plain = ESConfig(seed=es.seed)
+        out += "".join(_flag("es-" + f.name.replace("_", "-"), getattr(es, f.name)) for f in fields(es)
+                       if getattr(es, f.name) != getattr(plain, f.name))
+    return out
+
+
+def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None,
+                 sac: TrainConfig | None = None, es: ESConfig | None = None) -> str:
+    """The one command that makes a shipped driver, with the flags of whatever ``selection``, ``sac`` and ``es``
+    set away from their defaults (:func:`config_flags`)."""
     return (f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
-            + (selection.flags() if selection else ""))
+            + (selection.flags() if selection else "") + config_flags(sac, es))
 
 
 def git_commit() -> str | None:
@@ -141,7 +169,7 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
                         log=log, command=None)
     if selection.candidates == 1:
         return _run_one(sac, es, Path(run_dir), resume=resume, progress=progress, log=log,
-                        command=command_line(sac.tyre, sac.layout, sac.seed, selection))
+                        command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es))
     return _run_candidates(sac, es, Path(run_dir), selection, resume=resume, progress=progress, log=log)
 
 
@@ -164,7 +192,7 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
     run_dir.mkdir(parents=True, exist_ok=True)
     state = _read_state(run_dir)
     state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(STAGES),
-                 command=command_line(sac.tyre, sac.layout, sac.seed, selection), selection=asdict(selection))
+                 command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es), selection=asdict(selection))
     write_atomic(run_dir / STATE, json.dumps(state, indent=2))
     seeds = selection.seeds(sac.seed)
     screened = {}
@@ -173,7 +201,7 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         log(f"candidate {folder.name} ({seeds.index(seed) + 1} of {len(seeds)}): to the screen at "
             f"{selection.screen_iterations} ES iterations")
         _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, resume=folder.exists() and any(
-            folder.iterdir()), progress=progress, log=log, command=_candidate_command(sac, seed),
+            folder.iterdir()), progress=progress, log=log, command=_candidate_command(sac, es, seed),
             stop_es_at=selection.screen_iterations)
         screened[folder.name] = screen(folder, selection)
     kept = min(screened, key=lambda name: _screen_key(screened[name]))
@@ -183,7 +211,7 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         + f" -> {kept} goes on")
     seed = screened[kept]["seed"]
     inner = _run_one(replace(sac, seed=seed), replace(es, seed=seed), run_dir / kept, resume=True,
-                     progress=progress, log=log, command=_candidate_command(sac, seed))
+                     progress=progress, log=log, command=_candidate_command(sac, es, seed))
     others = [s for name, s in screened.items() if name != kept]
     state["stages"] = {
         "screen": {"candidates": [s["seed"] for s in others],
@@ -200,8 +228,9 @@ def candidate_name(seed: int) -> str:
     return f"seed{seed}"
 
 
-def _candidate_command(sac: TrainConfig, seed: int) -> str:
-    return command_line(sac.tyre, sac.layout, seed, Selection(candidates=1))
+def _candidate_command(sac: TrainConfig, es: ESConfig, seed: int) -> str:
+    return command_line(sac.tyre, sac.layout, seed, Selection(candidates=1), replace(sac, seed=seed),
+                        replace(es, seed=seed))
 
 
 def _time_text(value: float | None) -> str:

@@ -2,6 +2,7 @@
 
 import json
 import math
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -27,6 +28,15 @@ def train(*args):
                           text=True, timeout=600)
 
 
+def same_settings(command, argv):
+    """Whether a recorded command line parses to the same SAC, ES and candidate settings as ``argv``."""
+    from agents.cli import parse
+
+    words = shlex.split(command)
+    assert words[:2] == ["python", "train.py"]
+    return parse(words[2:])[1:] == parse(argv)[1:]
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline") / "run"
@@ -40,8 +50,9 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     assert "stage sac:" in done.stdout and "stage es:" in done.stdout
     assert "nan" not in done.stdout.lower()  # an evaluation that does not finish prints DNF (reason)
     meta = json.loads((out / "driver" / "meta.json").read_text())
-    # the flags of a tiny run are not recorded, those of the candidates are
-    assert meta["command"] == "python train.py --tyre 2 --layout fwd --candidates 1"
+    # the command records every flag that made the run: parsed back it gives the run's settings
+    assert meta["command"].startswith("python train.py --tyre 2 --layout fwd --candidates 1 --timesteps 400")
+    assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", *TINY_SAC, *TINY_ES, *ONE])
     assert meta["from_scratch"] is True and meta["uses_ocp_data"] is False and meta["variant"] == "sac-es"
     stages = meta["stages"]
     assert stages["sac"]["env_steps"] == 400
@@ -170,7 +181,8 @@ def test_export_ships_both_stages_of_a_from_scratch_run(tiny_run, tmp_path):
     assert written == [tmp_path / "models" / "sac-es" / "tyre2_fwd", tmp_path / "models" / "tyre2_fwd"]
     es_meta = json.loads((written[0] / "meta.json").read_text())
     sac_meta = json.loads((written[1] / "meta.json").read_text())
-    assert es_meta["command"] == sac_meta["command"] == "python train.py --tyre 2 --layout fwd --candidates 1"
+    assert es_meta["command"] == sac_meta["command"] == json.loads((tiny / "driver" / "meta.json").read_text())[
+        "command"]
     assert sac_meta["variant"] == "sac" and es_meta["variant"] == "sac-es"
     assert agents.SACDriver(written[1]).config.layout == "fwd"
 
@@ -235,7 +247,10 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1"]  # the other one stopped at the screen
     assert not (out / other / "driver").exists()
     meta = json.loads((out / "driver" / "meta.json").read_text())
-    assert meta["command"] == "python train.py --tyre 2 --layout fwd --seed 1 --screen-iterations 1 --screen-window 1"
+    assert meta["command"].startswith("python train.py --tyre 2 --layout fwd --seed 1 --screen-iterations 1 "
+                                      "--screen-window 1 --timesteps 400")
+    assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", "--seed", "1", *TINY_SAC, *TINY_ES,
+                                           *TINY_SCREEN])
     assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es"}
     assert meta["stages"]["es"]["iterations"] == 2
     # the budget holds the other candidate's work up to the screen: its SAC stage and its first ES iteration

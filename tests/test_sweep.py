@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents.cli import parse
 from agents.pipeline import kept_folder, run_name
 from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
@@ -39,7 +40,9 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
         assert r["cpu_seconds"] > 0 and 0.0 <= r["robust_finish_rate"] <= 1.0
         meta = json.loads((Path(r["run"]) / "driver" / "meta.json").read_text())
         expected = "python train.py --tyre 2 --layout fwd" + (f" --seed {r['seed']}" if r["seed"] else "")
-        assert meta["command"] == f"{expected} {SCREEN}" and meta["seed"] == r["seed"]
+        assert meta["command"].startswith(f"{expected} {SCREEN} ") and meta["seed"] == r["seed"]
+        parsed = parse(shlex.split(meta["command"])[2:])[1:]  # the recorded command holds the sweep's flags too
+        assert parsed == parse([*shlex.split(expected)[2:], *shlex.split(TINY)])[1:]
         assert meta["kept_seed"] in (2 * r["seed"], 2 * r["seed"] + 1)  # the candidates of run seed s: 2s, 2s+1
         assert [c["seed"] for c in r["candidates"]] == [2 * r["seed"], 2 * r["seed"] + 1]
         kept = [c for c in r["candidates"] if c["kept"]]
@@ -62,7 +65,7 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
 
     singles = collect(tmp_path / "runs", None, SINGLES)
     assert sorted(r["seed"] for r in singles) == sorted(meta_seed(r) for r in rows)
-    assert all(r["command"].endswith("--candidates 1") for r in singles)
+    assert all(" --candidates 1 " in r["command"] for r in singles)
     seeds_text = ", ".join(str(s) for s in sorted(r["seed"] for r in singles))
     assert "## Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
 
