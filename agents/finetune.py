@@ -182,7 +182,10 @@ class ESConfig:
     ``ramp_iterations`` robust iterations the pool models' errors, the start box beyond ``RANDOM_START`` and the
     sensor noise grow from nothing to the envelope's, in ten equal steps (:func:`ramp_stage`). The first
     ``plain_iterations`` of a robust run use plain ``RANDOM_START`` starts on the cell's own model (cheaper, and
-    faster progress from a slow actor); the robust starts come after."""
+    faster progress from a slow actor); the robust starts come after. ``plain_population`` x ``plain_starts``
+    (0: ``population`` x ``starts``) is the shape of those plain iterations (and of every iteration of a run
+    without ``robust``), :func:`iteration_shape`: as many runs per iteration, spread over more candidates and fewer
+    starts."""
 
     iterations: int = 2500
     population: int = 48
@@ -200,6 +203,8 @@ class ESConfig:
     plain_iterations: int = 1200
     eval_corners: bool = False
     ramp_iterations: int = 0
+    plain_population: int = 0
+    plain_starts: int = 0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -213,10 +218,12 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        for name in ("plain_iterations", "ramp_iterations"):
+        for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.plain_population % 2:
+            raise ValueError(f"plain_population must be even (antithetic pairs), got {self.plain_population}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
@@ -275,12 +282,27 @@ def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelop
     return cases
 
 
+def is_plain(config: ESConfig, iteration: int) -> bool:
+    """Whether an iteration draws plain RANDOM_START starts on the cell's own model (a run without ``robust``, or
+    the first ``plain_iterations`` of a robust one)."""
+    return not config.robust or iteration < config.plain_iterations
+
+
+def iteration_shape(config: ESConfig, iteration: int) -> tuple[int, int]:
+    """(candidates, starts) of one iteration: ``plain_population`` x ``plain_starts`` in the plain iterations
+    where set (0 falls back to ``population`` / ``starts``), else ``population`` x ``starts``."""
+    if is_plain(config, iteration):
+        return config.plain_population or config.population, config.plain_starts or config.starts
+    return config.population, config.starts
+
+
 def iteration_starts(rng: np.random.Generator, config: ESConfig, iteration: int = 0) -> list[tuple[int, int]]:
     """(model, start seed) of each start of one iteration: model -1 is the cell's own model from the Table 3 start,
     j >= 0 the pool model j from an envelope start (robust runs); without ``robust`` all are RANDOM_START on the
     cell's own model (model -2), as in the first ``plain_iterations`` of a robust run."""
-    seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, config.starts)]
-    if not config.robust or iteration < config.plain_iterations:
+    starts = iteration_shape(config, iteration)[1]
+    seeds = [int(x) for x in rng.integers(10**6, 2 * 10**6, starts)]
+    if is_plain(config, iteration):
         return [(-2, s) for s in seeds]
     models = rng.choice(config.model_pool, size=min(config.models_per_iteration, config.model_pool), replace=False)
     return [(-1 if k < config.nominal_starts else int(models[(k - config.nominal_starts) % len(models)]), seeds[k])
@@ -387,12 +409,12 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     cases = validation_cases(es.eval_starts, corners=envelope if es.eval_corners else None) if es.robust else None
     vecs: dict[tuple[int, int, float], UTurnVectorEnv] = {}
 
-    def vec_for(model: int, starts: int, stage: float = 1.0) -> UTurnVectorEnv:
-        if (model, starts, stage) not in vecs:
+    def vec_for(model: int, cars: int, stage: float = 1.0) -> UTurnVectorEnv:
+        if (model, cars, stage) not in vecs:
             kwargs = ({**env_kwargs, **scaled(envelope, pool[model], stage)[1].env_kwargs(tyre)} if model >= 0
                       else env_kwargs)
-            vecs[model, starts, stage] = UTurnVectorEnv(es.population * starts, **kwargs)
-        return vecs[model, starts, stage]
+            vecs[model, cars, stage] = UTurnVectorEnv(cars, **kwargs)
+        return vecs[model, cars, stage]
 
     def evaluate_theta(vector_theta: np.ndarray) -> dict[str, Any]:
         actor_module.load_state_dict(vector.state_dict(vector_theta))
@@ -414,10 +436,9 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         write_driver(out / "best", vector.state_dict(theta), config_sac, best_result)
         _history(out, best_result)
         log(_line(best_result, "start"))
-    half = es.population // 2
     for iteration in range(start_iteration, end):
         rng = np.random.default_rng([es.seed, iteration])
-        eps = rng.standard_normal((half, vector.size))
+        eps = rng.standard_normal((iteration_shape(es, iteration)[0] // 2, vector.size))
         thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])
         batched = BatchedActor(vector.split(thetas))
         starts = iteration_starts(rng, es, iteration)
@@ -429,7 +450,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             box = scaled(envelope, pool[model], stage)[0] if model >= 0 else envelope
             options = None if model == -1 else (RANDOM_START if model == -2 else box.start_options())
             noise = box.obs_noise if model >= 0 else 0.0
-            vec = vec_for(model, len(index), stage)
+            vec = vec_for(model, len(thetas) * len(index), stage)
             costs[:, index], finished[:, index] = population_costs(
                 vec, vector, thetas, [starts[k][1] for k in index], options=options,
                 obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched)

@@ -285,6 +285,26 @@ def test_finetune_writes_a_loadable_driver_and_resumes(tmp_path):
     assert episode.finished
 
 
+def test_the_plain_iterations_can_spread_their_runs_over_more_candidates(tmp_path):
+    from agents.finetune import CHECKPOINT, ESConfig, finetune, iteration_shape, iteration_starts
+
+    config = ESConfig(population=48, starts=6, plain_population=144, plain_starts=2, plain_iterations=1200)
+    assert [iteration_shape(config, i) for i in (0, 1199, 1200, 2499)] == [(144, 2)] * 2 + [(48, 6)] * 2
+    assert [m for m, _ in iteration_starts(np.random.default_rng(0), config, 1199)] == [-2, -2]
+    assert len(iteration_starts(np.random.default_rng(0), config, 1200)) == 6
+    assert iteration_shape(ESConfig(plain_iterations=1200), 0) == (48, 6)  # 0: the robust phase's shape
+    assert iteration_shape(ESConfig(robust=False, plain_population=8), 5000) == (8, 6)  # a plain run: always
+    with pytest.raises(ValueError, match="plain_population must be even"):
+        ESConfig(plain_population=7).check()
+    # 2 plain iterations of 6 candidates x 1 start, then 1 robust one of 4 x 2: 2 * 6 + 4 * 2 runs
+    out = tmp_path / "es"
+    finetune(4, "fwd", out, config=ESConfig(iterations=3, population=4, starts=2, plain_population=6, plain_starts=1,
+                                            plain_iterations=2, eval_every=1, eval_starts=1, model_pool=1),
+             log=lambda _: None)
+    with np.load(out / CHECKPOINT) as state:
+        assert int(state["episodes"]) == 2 * 6 + 4 * 2 and int(state["iteration"]) == 3
+
+
 def test_es_gradient_and_adam_descend_a_quadratic():
     from agents.finetune import Adam, centered_ranks, es_gradient
 
