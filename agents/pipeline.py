@@ -93,7 +93,7 @@ class Selection:
     def flags(self) -> str:
         """The command-line flags of the values that differ from the defaults."""
         default = Selection()
-        return "".join(f" --{f.name.replace('_', '-')} {getattr(self, f.name)}" for f in fields(self)
+        return "".join(_flag(f.name.replace("_", "-"), getattr(self, f.name)) for f in fields(self)
                        if getattr(self, f.name) != getattr(default, f.name))
 
 
