@@ -16,9 +16,10 @@ Built-in sources (``--drivers``):
                    (:class:`uturn_env.ocp.ReplayDriver`)
 ``env-optimum``    the shipped env optimum (``uturn_env/data/env_optima/``): env actions optimised through the env's
                    own step, replayed open loop (:class:`uturn_env.ocp.ActionReplayDriver`)
-``ocp-tracker``    a linear time-varying MPC around the env optimum, scheduled on the distance along the road,
-                   with the road edges and the action bounds as constraints (:mod:`uturn_env.ocp.mpc`; its
-                   unconstrained TV-LQR: :mod:`uturn_env.ocp.tracker`)
+``ocp-tracker``    a nonlinear MPC around the env optimum: at every step the env's own step is linearised along
+                   the driver's predicted run, the deviations from the optimum taken at the predicted places on
+                   the road, the road edges and the action bounds as constraints (:mod:`uturn_env.ocp.nmpc`; its
+                   linear predecessors: :mod:`uturn_env.ocp.mpc`, :mod:`uturn_env.ocp.tracker`)
 ``reference``      :class:`uturn_env.drivers.PathFollower`, the non-learned path follower
 ``sac``            the shipped SAC driver of the cell (``agents/models/tyre{T}_{layout}/``, :func:`agents.load`)
 ``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``agents/models/sac-es/``,
@@ -127,10 +128,10 @@ def _env_optimum_driver(tyre: int, layout: str) -> Driver | None:
 
 
 def _tracker_driver(tyre: int, layout: str) -> Driver | None:
-    from uturn_env.ocp.mpc import make_mpc
+    from uturn_env.ocp.nmpc import make_nmpc
 
     try:
-        return make_mpc(tyre, layout)
+        return make_nmpc(tyre, layout)
     except FileNotFoundError:
         return None
 

@@ -4,20 +4,22 @@
     python -m eval.tracker --cells 4-awd,1-fwd
     python -m eval.tracker --tune               # the search that chose uturn_env.ocp.tracker.TUNED (prints it)
     python -m eval.tracker --tune-mpc           # the search that chose uturn_env.ocp.mpc.TUNED_MPC (prints it)
+    python -m eval.tracker --tune-nmpc          # the search that chose uturn_env.ocp.nmpc.TUNED_NMPC (prints it)
     python -m eval.tracker --tune-headroom --cells 2-rwd,3-fwd,3-rwd,4-rwd
                                                 # the search that chose uturn_env.ocp.headroom.TUNED_HEADROOM
     python -m eval.tracker --make-references    # solve the headroom references -> uturn_env/ocp/references/
 
 Per cell: the OCP optimum, the env optimum replayed open loop (``env-optimum``), the tracker reference (the env
 optimum, or where :data:`uturn_env.ocp.headroom.TUNED_HEADROOM` says so the env optimum with steer-rate headroom),
-the TV-LQR of :mod:`uturn_env.ocp.tracker` (``lqr``, finish rates only) and ``ocp-tracker``, the LTV-MPC of
-:mod:`uturn_env.ocp.mpc`, both around the tracker reference, from the nominal start (time, gap to the OCP optimum),
-from the leaderboard's 20 randomised starts (``RANDOM_START``, seeds 0-19) and on the leaderboard's robustness set
-(:func:`uturn_env.robustness.robustness_set`, 50 runs: the same 20 randomised starts, 10 doubled starts, 8 model
-corners and 12 mixed cases with sensor noise), run exactly as ``eval.leaderboard`` runs them; the finish rates of
-``env-optimum`` and ``lqr`` on the same sets beside it; and the MPC's control time per step: the wall time of one
-``mpc(obs)`` call (state from the observation, interpolation at the car's ss, the QP), mean, 99th percentile and
-largest over all its calls in the cell's 71 runs, one thread.
+the TV-LQR of :mod:`uturn_env.ocp.tracker` (``lqr``) and the LTV-MPC of :mod:`uturn_env.ocp.mpc` (``ltv-mpc``), finish
+rates only, and ``ocp-tracker``, the NMPC of :mod:`uturn_env.ocp.nmpc`, all three around the tracker reference;
+``ocp-tracker`` from the nominal start (time, gap to the OCP optimum), from the leaderboard's 20 randomised starts
+(``RANDOM_START``, seeds 0-19) and on the leaderboard's robustness set (:func:`uturn_env.robustness.robustness_set`,
+50 runs: the same 20 randomised starts, 10 doubled starts, 8 model corners and 12 mixed cases with sensor noise),
+run exactly as ``eval.leaderboard`` runs them; the finish rates of ``env-optimum``, ``lqr`` and ``ltv-mpc`` on the
+same sets beside it; and the NMPC's control time per step: the wall time of one ``nmpc(obs)`` call (state from the
+observation, prediction, linearisation, the QP), mean, 99th percentile and largest over all its calls in the
+cell's 71 runs, one thread.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ from uturn_env.ocp.headroom import (  # noqa: E402
     tracker_reference,
 )
 from uturn_env.ocp.mpc import MPC_GRID, TUNED_MPC, make_mpc, mpc_settings  # noqa: E402
+from uturn_env.ocp.nmpc import NMPC_GRID, TUNED_NMPC, make_nmpc, nmpc_settings  # noqa: E402
 from uturn_env.ocp.tracker import (  # noqa: E402
     TUNED,
     TUNING_GRID,
@@ -94,9 +97,10 @@ def evaluate(tyre: int, layout: str) -> dict[str, Any]:
     reference = tracker_reference(tyre, layout)
     started = time.perf_counter()
     linear = linearise(env, reference)
-    tracker = make_mpc(tyre, layout, reference, linear=linear)
+    tracker = make_nmpc(tyre, layout, reference, linear=linear)
     build = time.perf_counter() - started
     lqr = make_tracker(tyre, layout, reference, linear=linear)
+    ltv = make_mpc(tyre, layout, reference, linear=linear)
     timed = _Timed(tracker)
     nominal = rollout(env, timed, seed=0)
     randoms = [rollout(env, timed, seed=seed, options=dict(RANDOM_START)) for seed in RANDOM_STARTS]
@@ -106,6 +110,8 @@ def evaluate(tyre: int, layout: str) -> dict[str, Any]:
     open_robust = robustness_runs(open_loop, tyre, layout, cases)
     lqr_randoms = [rollout(env, lqr, seed=seed, options=dict(RANDOM_START)) for seed in RANDOM_STARTS]
     lqr_robust = robustness_runs(lqr, tyre, layout, cases)
+    ltv_randoms = [rollout(env, ltv, seed=seed, options=dict(RANDOM_START)) for seed in RANDOM_STARTS]
+    ltv_robust = robustness_runs(ltv, tyre, layout, cases)
     return {
         "ocp": optimum, "env": replayed.time if replayed.finished else float("nan"),
         "reference": reference.manoeuvre_time, "steer_limit": steer_limit(tyre, layout),
@@ -113,7 +119,8 @@ def evaluate(tyre: int, layout: str) -> dict[str, Any]:
         "random": _finished(randoms), "robust": _finished(robust), "cases": len(cases),
         "env_random": _finished(open_randoms), "env_robust": _finished(open_robust),
         "lqr_random": _finished(lqr_randoms), "lqr_robust": _finished(lqr_robust),
-        "settings": mpc_settings(tyre, layout), "qp_failures": tracker.failures,
+        "ltv_random": _finished(ltv_randoms), "ltv_robust": _finished(ltv_robust),
+        "settings": tracker.settings, "qp_failures": tracker.failures,
         "mean_us": 1e6 * sum(timed.times) / len(timed.times), "max_us": 1e6 * max(timed.times),
         "p99_us": 1e6 * float(np.percentile(timed.times, 99)),
         "calls": len(timed.times), "build_s": build,
@@ -134,27 +141,29 @@ def markdown(rows: dict[tuple[int, str], dict[str, Any]], load: tuple[float, flo
         "command within +-limit (`uturn_env.ocp.headroom`, limit per cell from `TUNED_HEADROOM`, chosen on the "
         "randomised starts with seeds 1000-1019; 1: the env optimum itself), replayed open loop from the nominal "
         "start; `lqr`: the TV-LQR around it (`uturn_env.ocp.tracker`, weights `TUNED`, chosen "
-        "on the same seeds); `ocp-tracker`: the LTV-MPC around the same reference "
-        "(`uturn_env.ocp.mpc`: the LQR's linearisation and weights, its Riccati matrix as the terminal cost, the "
-        "road edges of both axles as soft constraints and the action bounds as hard ones; horizon N [steps] and "
-        "the speed cap (V <= V_ref(ss) as a soft constraint, `-`: none) per cell from `TUNED_MPC`, chosen on the "
-        "same seeds 1000-1019). random: finished of the leaderboard's "
+        "on the same seeds); `ltv-mpc`: the LTV-MPC around it (`uturn_env.ocp.mpc`: the LQR's linearisation along "
+        "the reference, horizon and speed cap per cell from `TUNED_MPC`); `ocp-tracker`: the NMPC around the same "
+        "reference (`uturn_env.ocp.nmpc`: at every step the shifted plan is driven through the env's step, the "
+        "step linearised along that prediction, one condensed QP with the LQR's weights, its Riccati matrix as the "
+        "terminal cost, the road edges of both axles soft, the action bounds hard; horizon N [steps] and the factor "
+        "on the LQR's weight on V per cell from `TUNED_NMPC`, chosen on the same seeds 1000-1019). random: "
+        "finished of the leaderboard's "
         f"{n_random} randomised starts (seeds 0-19); robustness: finished of the leaderboard's robustness set "
         "(`uturn_env.robustness.robustness_set`); both as `eval.leaderboard` runs them. Control time: the wall time "
-        "of one `ocp-tracker(obs)` call (state from the observation, interpolation at the car's ss, the QP), mean, "
-        "99th percentile and largest over all its calls in the cell, one thread; QP fail: calls whose QP the "
-        "solver did not solve (those fall back to the LQR's action); build: linearisation, Riccati recursion and "
-        f"condensing, once per cell. 1-minute load average of this {os.cpu_count()}-core machine at the start and "
-        f"end of the run: {load[0]:.2f}, {load[1]:.2f}.",
+        "of one `ocp-tracker(obs)` call (state from the observation, the prediction, its linearisation, the QP), "
+        "mean, 99th percentile and largest over all its calls in the cell, one thread; QP fail: calls whose QP the "
+        "solver did not solve (those keep the shifted plan); build: the reference's linearisation and Riccati "
+        "recursion (terminal cost) and the NMPC's functions, once per cell. 1-minute load average of this "
+        f"{os.cpu_count()}-core machine at the start and end of the run: {load[0]:.2f}, {load[1]:.2f}.",
         "",
         f"Targets: nominal gap <= +{NOMINAL_GAP_TARGET} %, random >= {RANDOM_TARGET:.0%}; a cell that misses one is "
         "marked **no**.",
         "",
         "| cell | OCP | env-optimum (gap) | reference (gap) / steer limit | ocp-tracker nominal (gap) | "
         "nominal target | env-optimum random / "
-        "robustness | lqr random / robustness | ocp-tracker random | random target | ocp-tracker robustness | N / "
-        "speed cap | control time mean / p99 / max [ms] | QP fail | build [s] |",
-        "|---|---:|---:|---:|---:|:---:|---:|---:|---:|:---:|---:|:---:|---:|---:|---:|",
+        "robustness | lqr random / robustness | ltv-mpc random / robustness | ocp-tracker random | random target | "
+        "ocp-tracker robustness | N / speed weight | control time mean / p99 / max [ms] | QP fail | build [s] |",
+        "|---|---:|---:|---:|---:|:---:|---:|---:|---:|---:|:---:|---:|:---:|---:|---:|---:|",
     ]
     for (tyre, layout), r in rows.items():
         cases = r["cases"]
@@ -166,15 +175,19 @@ def markdown(rows: dict[tuple[int, str], dict[str, Any]], load: tuple[float, flo
                      f"{r['reference']:.4f} ({_gap(r['reference'], r['ocp']):+.3f}) / {r['steer_limit']:g} | "
                      f"{nominal} | {'yes' if ok_nominal else '**no**'} | {r['env_random']}/{n_random} / "
                      f"{r['env_robust']}/{cases} | {r['lqr_random']}/{n_random} / {r['lqr_robust']}/{cases} | "
+                     f"{r['ltv_random']}/{n_random} / {r['ltv_robust']}/{cases} | "
                      f"{r['random']}/{n_random} | {'yes' if ok_random else '**no**'} | {r['robust']}/{cases} | "
-                     f"{settings_label(r['settings'])} | {r['mean_us'] / 1e3:.2f} / {r['p99_us'] / 1e3:.2f} / "
+                     f"{r['settings'].horizon} / {r['settings'].speed_weight:g} | {r['mean_us'] / 1e3:.2f} / "
+                     f"{r['p99_us'] / 1e3:.2f} / "
                      f"{r['max_us'] / 1e3:.1f} | {r['qp_failures']}/{r['calls']} | {r['build_s']:.2f} |")
     total = list(rows.values())
     met = sum(r["tracker"] == r["tracker"] and _gap(r["tracker"], r["ocp"]) <= NOMINAL_GAP_TARGET
               and r["random"] >= RANDOM_TARGET * n_random for r in total)
     lqr_met = sum(r["lqr_random"] >= RANDOM_TARGET * n_random for r in total)
+    ltv_met = sum(r["ltv_random"] >= RANDOM_TARGET * n_random for r in total)
     lines += ["", f"Cells meeting both targets: {met}/{len(total)} (random target with the LQR: {lqr_met}/"
-              f"{len(total)}). Control time over all cells: 99th percentile of the cells' calls at most "
+              f"{len(total)}, with the LTV-MPC: {ltv_met}/{len(total)}). Control time over all cells: 99th "
+              "percentile of the cells' calls at most "
               f"{max(r['p99_us'] for r in total) / 1e3:.2f} ms, largest single call "
               f"{max(r['max_us'] for r in total) / 1e3:.1f} ms (the control period is 50 ms; the largest calls are "
               "the process being descheduled on the loaded machine, see the load average)."]
@@ -199,6 +212,8 @@ def _grid_search(cells: list[tuple[int, str]], points: Any, make: Any, table: di
                 print(f"  {tyre}-{layout} {point}: {finished}/{len(TUNING_SEEDS)}", flush=True)
             if finished > best[0]:
                 best = (finished, point)
+            if finished == len(TUNING_SEEDS):  # no later point can finish more
+                break
         chosen[(tyre, layout)] = best[1]
         has = table.get((tyre, layout))
         shipped = "" if has == best[1] else f" ({name} has {has})"
@@ -213,17 +228,20 @@ def tune(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[float, ...
                         TUNED, "TUNED")
 
 
-def settings_label(settings: Any) -> str:
-    cap = "-" if settings.speed_margin is None else f"{settings.speed_margin:g}"
-    return f"{settings.horizon} / {cap}"
-
-
 def tune_mpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[Any, ...]]:
     """For each cell the first point of MPC_GRID with the most finished starts on TUNING_SEEDS."""
     return _grid_search(cells, MPC_GRID,
                         lambda t, lay, ref, lin, point: make_mpc(t, lay, ref, settings=mpc_settings(t, lay, point),
                                                                  linear=lin),
                         TUNED_MPC, "TUNED_MPC", verbose=True)
+
+
+def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
+    """For each cell the first speed weight of NMPC_GRID with the most finished starts on TUNING_SEEDS (around the
+    cell's tracker reference)."""
+    return _grid_search(cells, NMPC_GRID,
+                        lambda t, lay, ref, lin, point: make_nmpc(t, lay, settings=nmpc_settings(t, lay, point)),
+                        TUNED_NMPC, "TUNED_NMPC", verbose=True)
 
 
 def tune_headroom(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
@@ -268,6 +286,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "tracker.md")
     parser.add_argument("--tune", action="store_true", help="rerun the search for TUNED and print it")
     parser.add_argument("--tune-mpc", action="store_true", help="rerun the search for TUNED_MPC and print it")
+    parser.add_argument("--tune-nmpc", action="store_true", help="rerun the search for TUNED_NMPC and print it")
     parser.add_argument("--tune-headroom", action="store_true",
                         help="rerun the search for uturn_env.ocp.headroom.TUNED_HEADROOM and print it")
     parser.add_argument("--make-references", action="store_true",
@@ -279,6 +298,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.tune_mpc:
         print(tune_mpc(cells))
+        return
+    if args.tune_nmpc:
+        print(tune_nmpc(cells))
         return
     if args.tune_headroom:
         print(tune_headroom(cells))
@@ -292,7 +314,8 @@ def main(argv: list[str] | None = None) -> None:
         rows[cell] = evaluate(*cell)
         r = rows[cell]
         print(f"{cell[0]}-{cell[1]}: env {r['env']:.4f}, tracker {r['tracker']:.4f} ({r['termination']}), random "
-              f"{r['random']}/{len(RANDOM_STARTS)} (lqr {r['lqr_random']}), robustness {r['robust']}/{r['cases']}, "
+              f"{r['random']}/{len(RANDOM_STARTS)} (lqr {r['lqr_random']}, ltv-mpc {r['ltv_random']}), robustness "
+              f"{r['robust']}/{r['cases']}, "
               f"{r['mean_us']:.0f} us/step", flush=True)
     command = "python -m eval.tracker" + ("" if args.cells == "all" else f" --cells {args.cells}")
     write_atomic(args.out, markdown(rows, (load_start, os.getloadavg()[0]), command))

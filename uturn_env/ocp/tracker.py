@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -175,13 +176,9 @@ class Linearisation:
     b: np.ndarray
 
 
-def step_jacobians(env: UTurnEnv, reference: EnvOptimum) -> tuple[np.ndarray, np.ndarray]:
-    """(A_k, B_k): dF/dz (n, 16, 16) and dF/da (n, 16, 2) of the env step at every reference step (z_k, a_k),
-    with the modes the reference's own step takes there held (:func:`~uturn_env.ocp.env_optimum.run_modes`: the
-    road segment and the drive/brake torque split at every RK4 stage point, and which wheels the brake lock holds
-    at omega = 0 after every substep). A wheel the reference's step locks has zero derivatives there, as the env's
-    lock (a projection onto omega = 0) has for a small deviation; the road curvature and the split are those of
-    the reference's stage points."""
+def step_jacobian_function(env: UTurnEnv) -> tuple[Any, Any]:
+    """(J, F_held): J(z, a, K, kt, lock) -> (dF/dz, dF/da), the Jacobians of the env step with its modes held
+    (:func:`~uturn_env.ocp.env_optimum.env_step_functions`' F_held, also returned)."""
     import casadi as ca
 
     _, step_held = env_step_functions(env)
@@ -190,6 +187,17 @@ def step_jacobians(env: UTurnEnv, reference: EnvOptimum) -> tuple[np.ndarray, np
                              ("lock", 2 * env.integrator.substeps)))
     out = step_held(z, a, ks, kts, locks)[0]
     jac = ca.Function("env_step_jacobian", [z, a, ks, kts, locks], [ca.jacobian(out, z), ca.jacobian(out, a)])
+    return jac, step_held
+
+
+def step_jacobians(env: UTurnEnv, reference: EnvOptimum) -> tuple[np.ndarray, np.ndarray]:
+    """(A_k, B_k): dF/dz (n, 16, 16) and dF/da (n, 16, 2) of the env step at every reference step (z_k, a_k),
+    with the modes the reference's own step takes there held (:func:`~uturn_env.ocp.env_optimum.run_modes`: the
+    road segment and the drive/brake torque split at every RK4 stage point, and which wheels the brake lock holds
+    at omega = 0 after every substep). A wheel the reference's step locks has zero derivatives there, as the env's
+    lock (a projection onto omega = 0) has for a small deviation; the road curvature and the split are those of
+    the reference's stage points."""
+    jac, step_held = step_jacobian_function(env)
     n = len(reference.actions)
     z_ref = reference.states[: n + 1]
     curvature, split, locked = run_modes(env, z_ref, reference.actions, step_held)  # the reference's smooth pieces
@@ -267,4 +275,4 @@ def make_tracker(tyre: int, layout: str, reference: EnvOptimum | None = None,
 
 __all__ = ["TRACKED", "TUNED", "TUNING_GRID", "TUNING_SEEDS", "Linearisation", "Tracker", "TrackerWeights",
            "grid_weights", "linearise", "lqr_gains", "make_tracker", "riccati", "state_from_obs", "state_weights",
-           "step_jacobians", "tuned_weights"]
+           "step_jacobian_function", "step_jacobians", "tuned_weights"]
