@@ -236,9 +236,9 @@ def tune_mpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[Any, .
                         TUNED_MPC, "TUNED_MPC", verbose=True)
 
 
-def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
-    """For each cell the first speed weight of NMPC_GRID with the most finished starts on TUNING_SEEDS (around the
-    cell's tracker reference)."""
+def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[int, float]]:
+    """For each cell the first point (horizon, speed weight) of NMPC_GRID with the most finished starts on
+    TUNING_SEEDS (around the cell's tracker reference)."""
     return _grid_search(cells, NMPC_GRID,
                         lambda t, lay, ref, lin, point: make_nmpc(t, lay, settings=nmpc_settings(t, lay, point)),
                         TUNED_NMPC, "TUNED_NMPC", verbose=True)

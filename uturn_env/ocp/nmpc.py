@@ -39,6 +39,7 @@ milliseconds at N = 15 (``eval.tracker`` measures it), well inside the 50 ms con
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -77,21 +78,24 @@ class NMPCSettings:
     speed_weight: float = 1.0
 
 
-#: The values :data:`TUNED_NMPC` is chosen from: the factor on the weight on V (1: the LQR's own weights). A
-#: smaller one lets a car that starts slow keep to the line at its own speed instead of pushing for the
-#: reference's (measured on wet RWD: the slow starts spun out under power with the LQR's weight).
-NMPC_GRID: tuple[float, ...] = (1.0, 0.2)
+#: The grid :data:`TUNED_NMPC` is chosen from: (horizon, speed_weight) of :class:`NMPCSettings`, in this order. A
+#: speed weight below 1 lets a car that starts slow keep to the line at its own speed instead of pushing for the
+#: reference's; a longer horizon sees more of the drift ahead.
+NMPC_GRID: tuple[tuple[int, float], ...] = ((15, 1.0), (15, 0.2), (25, 1.0), (25, 0.2))
 
-#: Per cell (tyre, layout): ``speed_weight``; a cell not in it uses 1. Chosen by measurement
-#: (``python -m eval.tracker --tune-nmpc``): for each cell the first value of :data:`NMPC_GRID` with the most
-#: finished randomised starts on the tuning seeds 1000-1019.
-TUNED_NMPC: dict[tuple[int, str], float] = {(2, "rwd"): 0.2}
+#: Per cell (tyre, layout): (horizon, speed_weight); a cell not in it uses the defaults of :class:`NMPCSettings`.
+#: Chosen by measurement (``python -m eval.tracker --tune-nmpc``): for each cell the first point of :data:`NMPC_GRID`
+#: with the most finished randomised starts on the tuning seeds 1000-1019.
+TUNED_NMPC: dict[tuple[int, str], tuple[int, float]] = {(2, "awd"): (15, 0.2), (4, "rwd"): (25, 1.0)}
 
 
-def nmpc_settings(tyre: int, layout: str, speed_weight: float | None = None) -> NMPCSettings:
-    """The settings of a cell: ``speed_weight`` as given, else the cell's :data:`TUNED_NMPC` (1 if not in it)."""
-    weight = speed_weight if speed_weight is not None else TUNED_NMPC.get((tyre, layout), 1.0)
-    return NMPCSettings(speed_weight=weight)
+def nmpc_settings(tyre: int, layout: str, point: tuple[int, float] | None = None) -> NMPCSettings:
+    """The settings of ``point`` (horizon, speed_weight), by default the cell's :data:`TUNED_NMPC` (the defaults
+    for a cell not in it)."""
+    point = point if point is not None else TUNED_NMPC.get((tyre, layout))
+    if point is None:
+        return NMPCSettings()
+    return NMPCSettings(horizon=point[0], speed_weight=point[1])
 
 
 class NMPCTracker:
@@ -126,10 +130,13 @@ class NMPCTracker:
         self._arms = (-veh.cg_to_rear, veh.cg_to_front)
         n_row = 2 * horizon  # rear and front axle at every predicted step
         n_var = 2 * horizon + n_row
-        self._qp = ca.conic("nmpc", "qpoases", {"h": ca.Sparsity.dense(n_var, n_var),
-                                                 "a": ca.Sparsity.dense(2 * n_row + 2 * horizon, n_var)},
-                            {"error_on_fail": False, "printLevel": "none", "sparse": False,
-                             "hessian_type": "posdef"})
+        pattern = {"h": ca.Sparsity.dense(n_var, n_var), "a": ca.Sparsity.dense(2 * n_row + 2 * horizon, n_var)}
+        options: dict[str, Any] = {"error_on_fail": False, "printLevel": "none", "sparse": False,
+                                   "hessian_type": "posdef"}
+        # qpOASES hot-starts every QP from the previous one and, once one has failed, refuses the next ones
+        # ("unable to perform homotopy"): a failed QP is retried once on a fresh solver, which is kept
+        self._new_qp = lambda: ca.conic("nmpc", "qpoases", pattern, options)
+        self._qp = self._new_qp()
         self._proj_rows = list(TRACKED)
         self._buffers = [np.zeros((1, N_SIM)), np.zeros((1, 2)), np.zeros((1, N_SIM)), np.zeros((1, 27)),
                          np.zeros(1), np.zeros(1)]
@@ -230,7 +237,7 @@ class NMPCTracker:
         lim, kt = self.model.limits, self.model.layout.drive_split
         after = run[1:]
         spin = kt * after[:, OMEGA_R] + (1.0 - kt) * after[:, OMEGA_F]
-        cap = np.asarray(power_cap(after.T, self.model, NUMPY), dtype=float)
+        cap = np.asarray(power_cap(list(after.T), self.model, NUMPY), dtype=np.float64)
         top = np.minimum(cap, lim.max_torque)
         slope = np.where((cap < lim.max_torque) & (spin > self.model.guards.min_axle_speed),
                          -cap / np.maximum(spin, 1e-9), 0.0)
@@ -255,6 +262,9 @@ class NMPCTracker:
         ubx = np.concatenate([(1.0 - plan).ravel(), np.full(n_row, inf)])
         self.calls += 1
         solution = self._qp(h=h, g=g, a=a_con, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        if not self._qp.stats()["success"]:
+            self._qp = self._new_qp()
+            solution = self._qp(h=h, g=g, a=a_con, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         if self._qp.stats()["success"]:
             plan = np.clip(plan + np.asarray(solution["x"]).ravel()[:n_u].reshape(horizon, 2), -1.0, 1.0)
         else:
