@@ -1,4 +1,4 @@
-"""ocp-tracker: the LTV-MPC (uturn_env.ocp.mpc) and the TV-LQR (uturn_env.ocp.tracker) around the env optimum."""
+"""The linear trackers around the env optimum: the LTV-MPC (uturn_env.ocp.mpc), the TV-LQR (uturn_env.ocp.tracker)."""
 
 from __future__ import annotations
 

@@ -40,7 +40,9 @@ Modules: :mod:`~uturn_env.ocp.result` (the result and its file format, the shipp
 :mod:`~uturn_env.ocp.transcription` (the NLP and the cache of built solvers), :mod:`~uturn_env.ocp.solve`
 (initial guess, cold / warm solves, the 12-cell chain), :mod:`~uturn_env.ocp.replay` (the open-loop replay drivers),
 :mod:`~uturn_env.ocp.env_optimum` (the env's own optimum: env actions optimised through the env's step,
-:func:`load_env_optimum`), :mod:`~uturn_env.ocp.tracker` (``ocp-tracker``, a TV-LQR around it).
+:func:`load_env_optimum`), :mod:`~uturn_env.ocp.nmpc` (``ocp-tracker``, a nonlinear MPC around it), its linear
+predecessors :mod:`~uturn_env.ocp.mpc` (an LTV-MPC) and :mod:`~uturn_env.ocp.tracker` (a TV-LQR), and
+:mod:`~uturn_env.ocp.headroom` (their references).
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """A linear time-varying MPC around the env optimum: the TV-LQR of :mod:`uturn_env.ocp.tracker` with the road edges
-and the action bounds as constraints.
+and the action bounds as constraints. (``ocp-tracker`` is now the NMPC of :mod:`uturn_env.ocp.nmpc`, which
+re-linearises along its own prediction; this one stays as its linear baseline in ``eval.tracker``.)
 
 The reference is the cell's tracker reference (:func:`~uturn_env.ocp.headroom.tracker_reference`): the shipped env
 optimum, or in the cells of :data:`~uturn_env.ocp.headroom.TUNED_HEADROOM` the env optimum solved with the steer

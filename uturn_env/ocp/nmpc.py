@@ -49,6 +49,7 @@ from ..env import UTurnEnv
 from ..episode import power_cap
 from .env_optimum import EnvOptimum, stage_modes
 from .headroom import tracker_reference
+from .mpc import HORIZON, MARGIN, SLACK_PENALTY
 from .tracker import (
     TRACKED,
     Linearisation,
@@ -62,10 +63,7 @@ from .tracker import (
     tuned_weights,
 )
 
-#: Default horizon [control steps], edge margin [m] and slack penalties (linear, quadratic) of :class:`NMPCTracker`.
-HORIZON = 15
-MARGIN = 0.01
-SLACK_PENALTY = (1e4, 1e6)
+# the defaults (horizon [control steps], edge margin [m], slack penalties) are the LTV-MPC's: one home for them
 
 
 @dataclass(frozen=True)
@@ -287,5 +285,5 @@ def make_nmpc(tyre: int, layout: str, reference: EnvOptimum | None = None, weigh
                        settings or nmpc_settings(tyre, layout), linear)
 
 
-__all__ = ["HORIZON", "MARGIN", "NMPC_GRID", "SLACK_PENALTY", "TUNED_NMPC", "NMPCSettings", "NMPCTracker",
+__all__ = ["NMPC_GRID", "TUNED_NMPC", "NMPCSettings", "NMPCTracker",
            "make_nmpc", "nmpc_settings"]
