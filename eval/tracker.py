@@ -245,15 +245,15 @@ def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[int, 
 
 
 def tune_headroom(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
-    """For each cell the first steer limit of STEER_LIMIT_GRID whose MPC (the cell's TUNED_MPC) finishes the most
-    starts of TUNING_SEEDS."""
+    """For each cell the first steer limit of STEER_LIMIT_GRID whose ocp-tracker (the NMPC with the cell's
+    TUNED_NMPC) finishes the most starts of TUNING_SEEDS."""
     chosen = {}
     for tyre, layout in cells:
         env = UTurnEnv(tyre, layout)
         best: tuple[int, float] = (-1, 1.0)
         for limit in STEER_LIMIT_GRID:
             reference = tracker_reference(tyre, layout, limit)
-            driver = make_mpc(tyre, layout, reference, linear=linearise(env, reference))
+            driver = make_nmpc(tyre, layout, reference, linear=linearise(env, reference))
             finished = sum(rollout(env, driver, seed=seed, options=dict(RANDOM_START)).finished
                            for seed in TUNING_SEEDS)
             print(f"  {tyre}-{layout} steer limit {limit:g}: reference {reference.manoeuvre_time:.4f} s, "
