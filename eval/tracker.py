@@ -246,23 +246,25 @@ def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[int, 
 
 def tune_headroom(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
     """For each cell the first steer limit of STEER_LIMIT_GRID whose ocp-tracker (the NMPC with the cell's
-    TUNED_NMPC) finishes the most starts of TUNING_SEEDS."""
+    TUNED_NMPC) finishes the most starts of TUNING_SEEDS; the shipped limit is kept where it ties with that (a tie on
+    20 starts is no evidence for a change)."""
     chosen = {}
     for tyre, layout in cells:
         env = UTurnEnv(tyre, layout)
-        best: tuple[int, float] = (-1, 1.0)
+        results: dict[float, int] = {}
         for limit in STEER_LIMIT_GRID:
             reference = tracker_reference(tyre, layout, limit)
             driver = make_nmpc(tyre, layout, reference, linear=linearise(env, reference))
-            finished = sum(rollout(env, driver, seed=seed, options=dict(RANDOM_START)).finished
-                           for seed in TUNING_SEEDS)
+            results[limit] = sum(rollout(env, driver, seed=seed, options=dict(RANDOM_START)).finished
+                                 for seed in TUNING_SEEDS)
             print(f"  {tyre}-{layout} steer limit {limit:g}: reference {reference.manoeuvre_time:.4f} s, "
-                  f"{finished}/{len(TUNING_SEEDS)}", flush=True)
-            if finished > best[0]:
-                best = (finished, limit)
-        chosen[(tyre, layout)] = best[1]
-        shipped = "" if steer_limit(tyre, layout) == best[1] else f" (TUNED_HEADROOM has {steer_limit(tyre, layout)})"
-        print(f"{tyre}-{layout}: {best[1]:g} finishes {best[0]}/{len(TUNING_SEEDS)}{shipped}", flush=True)
+                  f"{results[limit]}/{len(TUNING_SEEDS)}", flush=True)
+        most = max(results.values())
+        shipped = steer_limit(tyre, layout)
+        best = shipped if results.get(shipped) == most else next(k for k, v in results.items() if v == most)
+        chosen[(tyre, layout)] = best
+        note = "" if shipped == best else f" (TUNED_HEADROOM has {shipped:g})"
+        print(f"{tyre}-{layout}: {best:g} finishes {most}/{len(TUNING_SEEDS)}{note}", flush=True)
     return chosen
 
 

@@ -169,13 +169,16 @@ def test_headroom_references_keep_their_steer_limit_and_replay_in_the_env():
 
 
 def test_mpc_tracks_the_headroom_reference_from_the_nominal_start():
-    tyre, layout = next(iter(TUNED_HEADROOM))
-    reference = tracker_reference(tyre, layout)
-    episode = rollout(UTurnEnv(tyre, layout), make_mpc(tyre, layout), seed=0)
-    assert episode.finished
-    # measured on gravel RWD (limit 0.7): 0.8 ms from the reference's time, 8.8 ms from the env optimum's
-    assert abs(episode.time - reference.manoeuvre_time) < 2e-3
-    assert abs(episode.time - load_env_optimum(tyre, layout).manoeuvre_time) > 5e-3  # not the env optimum's run
+    """From the nominal start the LTV-MPC drives the headroom reference's run, not the env optimum's: its time is
+    within 2 ms of the reference's and far nearer to it than to the env optimum's (measured: wet RWD 0.0 against
+    1.2 ms, gravel RWD 0.8 against 8.8 ms)."""
+    for tyre, layout in TUNED_HEADROOM:
+        reference = tracker_reference(tyre, layout)
+        episode = rollout(UTurnEnv(tyre, layout), make_mpc(tyre, layout), seed=0)
+        assert episode.finished
+        to_reference = abs(episode.time - reference.manoeuvre_time)
+        assert to_reference < 2e-3
+        assert to_reference < 0.25 * abs(episode.time - load_env_optimum(tyre, layout).manoeuvre_time)
 
 
 def test_headroom_rejects_a_bad_steer_limit():
