@@ -46,7 +46,7 @@ import numpy as np
 from ..backend import NUMPY
 from ..dynamics import ALPHA, N_SIM, OMEGA_F, OMEGA_R, SN, SS, STEER, TORQUE, V
 from ..env import UTurnEnv
-from ..episode import power_cap
+from ..episode import axle_offsets, power_cap
 from .env_optimum import EnvOptimum, stage_modes
 from .headroom import tracker_reference
 from .mpc import HORIZON, MARGIN, SLACK_PENALTY
@@ -216,6 +216,7 @@ class NMPCTracker:
         e_ss[SS] = 1.0
         rows = np.zeros((2 * horizon, 2 * horizon))
         lo, hi = np.zeros(2 * horizon), np.zeros(2 * horizon)
+        offsets = axle_offsets(list(run[1:].T), self.model, NUMPY)  # the env's road-edge rule (eqs. 34-35)
         for j in range(horizon):
             proj = (np.eye(N_SIM) - np.outer(tangent_at[j], e_ss))[self._proj_rows]
             offset = proj @ (run[j + 1] - z_at[j])
@@ -226,7 +227,7 @@ class NMPCTracker:
             for axle, arm in enumerate(self._arms):  # y = sn + arm sin(alpha), linearised at the prediction
                 row = 2 * j + axle
                 rows[row] = gamma[j][SN] + arm * np.cos(run[j + 1, ALPHA]) * gamma[j][ALPHA]
-                y = run[j + 1, SN] + arm * np.sin(run[j + 1, ALPHA])
+                y = offsets[axle][j]
                 lo[row] = -self.road.right_width + settings.margin - y
                 hi[row] = self.road.left_width - settings.margin - y
         # ---- the env's clips as hard rows (the held step has them out of reach; the predicted env run obeys
