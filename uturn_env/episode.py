@@ -92,10 +92,16 @@ def axle_offsets(z: Sequence[Any], model: Model, ops: Any) -> tuple[Any, Any]:
     return z[SN] - model.vehicle.cg_to_rear * sin_a, z[SN] + model.vehicle.cg_to_front * sin_a
 
 
+def drive_spin(z: Sequence[Any], model: Model) -> Any:
+    """The torque-weighted axle spin of eq. 33 while driving, kt omegaR + (1 - kt) omegaF with kt the layout's
+    drive split [rad/s] (linear in the spins: also their derivatives)."""
+    kt = model.layout.drive_split
+    return kt * z[OMEGA_R] + (1.0 - kt) * z[OMEGA_F]
+
+
 def power_cap(z: Sequence[Any], model: Model, ops: Any) -> Any:
     """Largest propulsive gamma_t [m] the engine can deliver at the current axle spins (eq. 33)."""
-    spin = model.layout.drive_split * z[OMEGA_R] + (1.0 - model.layout.drive_split) * z[OMEGA_F]
-    return engine_torque_cap(spin, model, ops)
+    return engine_torque_cap(drive_spin(z, model), model, ops)
 
 
 def _slip(wheel_speed: Any, vx: Any, ops: Any) -> Any:

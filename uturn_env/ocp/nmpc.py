@@ -46,7 +46,7 @@ import numpy as np
 from ..backend import NUMPY
 from ..dynamics import ALPHA, N_SIM, OMEGA_F, OMEGA_R, SN, SS, STEER, TORQUE, V
 from ..env import UTurnEnv
-from ..episode import axle_offsets, power_cap
+from ..episode import axle_offsets, drive_spin, power_cap
 from .env_optimum import EnvOptimum, stage_modes
 from .headroom import tracker_reference
 from .mpc import HORIZON, MARGIN, SLACK_PENALTY
@@ -62,8 +62,6 @@ from .tracker import (
     step_jacobian_function,
     tuned_weights,
 )
-
-# the defaults (horizon [control steps], edge margin [m], slack penalties) are the LTV-MPC's: one home for them
 
 
 @dataclass(frozen=True)
@@ -233,14 +231,14 @@ class NMPCTracker:
         # ---- the env's clips as hard rows (the held step has them out of reach; the predicted env run obeys
         # them, so du = 0 is feasible): the steer within +-delta_max, the torque within its bounds and under the
         # power cap, min(cap, max torque) linearised in the axle spin where the cap is the lower one
-        lim, kt = self.model.limits, self.model.layout.drive_split
+        lim = self.model.limits
         after = run[1:]
-        spin = kt * after[:, OMEGA_R] + (1.0 - kt) * after[:, OMEGA_F]
+        spin = drive_spin(list(after.T), self.model)
         cap = np.asarray(power_cap(list(after.T), self.model, NUMPY), dtype=np.float64)
         top = np.minimum(cap, lim.max_torque)
         slope = np.where((cap < lim.max_torque) & (spin > self.model.guards.min_axle_speed),
                          -cap / np.maximum(spin, 1e-9), 0.0)
-        spin_rows = kt * gamma[:, OMEGA_R] + (1.0 - kt) * gamma[:, OMEGA_F]
+        spin_rows = drive_spin(list(np.moveaxis(gamma, 1, 0)), self.model)
         clip_rows = np.vstack([gamma[:, STEER], gamma[:, TORQUE] - slope[:, None] * spin_rows])
         clip_lo = np.minimum(np.concatenate([-lim.max_steer - after[:, STEER], lim.min_torque - after[:, TORQUE]]),
                              0.0)
