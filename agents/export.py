@@ -1,7 +1,8 @@
 """Ship a finished pipeline run as the pre-trained drivers of its cell: ``python -m agents.export runs/tyre4_awd``.
 
 Copies what inference needs (policy.pt, config.json, result.json) and the provenance (meta.json with the command,
-CPU and wall seconds per stage, env steps, episodes, git commit, thread settings; the learning curve) of
+CPU and wall seconds per stage, env steps, episodes, git commit, thread settings, package versions; the learning
+curve) of
 
 * the final driver (``<run>/driver``, the ES stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
   default driver of ``agents.load``;

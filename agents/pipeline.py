@@ -14,8 +14,8 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    from :data:`agents.finetune.TRAINING_ENVELOPE`. Its kept actor is the default driver (variant ``sac-es``).
 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
-steps and episodes, git commit, thread settings). ``pipeline.json`` records each finished stage. A killed run
-continues with ``--resume`` at the stage and checkpoint it reached; a finished one says so.
+steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.
+A killed run continues with ``--resume`` at the stage and checkpoint it reached; a finished one says so.
 
 **Candidates** (:class:`Selection`): the same recipe lands far apart from seed to seed (``results/seeds.md``: a
 gap spread of several points in a cell, and a seed whose SAC actor never finishes), and how a seed will end shows
@@ -148,6 +148,24 @@ def thread_settings(torch_threads: int) -> dict[str, Any]:
     return {"torch_threads": torch_threads, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
             "MKL_NUM_THREADS": os.environ.get("MKL_NUM_THREADS"), "cpu_count": os.cpu_count(),
             "machine": platform.machine(), "python": platform.python_version()}
+
+
+#: The packages whose versions a driver's meta.json records: the same command, seed and commit give the same driver
+#: bit for bit only on the same versions (a newer numpy or torch moves a rollout by ~1e-8 s, and ES amplifies that).
+RECORDED_PACKAGES = ("numpy", "scipy", "casadi", "torch", "gymnasium", "stable-baselines3")
+
+
+def package_versions() -> dict[str, str | None]:
+    """The installed versions of :data:`RECORDED_PACKAGES` (None where one is missing)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found: dict[str, str | None] = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            found[name] = version(name)
+        except PackageNotFoundError:
+            found[name] = None
+    return found
 
 
 def _read_state(run_dir: Path) -> dict[str, Any]:
@@ -405,6 +423,7 @@ def _write_driver(run_dir: Path, state: dict[str, Any], sac: TrainConfig, made_i
         "sac_result": (stages.get("sac") or {}).get("best"),
         "git_commit": git_commit(),
         "threads": thread_settings(sac.threads),
+        "packages": package_versions(),
     }
     write_atomic(target / "meta.json", json.dumps(meta, indent=2, default=float))
     state["driver"] = meta

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import stable_baselines3
+import torch
 
 import agents
 from uturn_env import UTurnEnv
@@ -62,6 +64,8 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     assert 0 < stages["sac"]["cpu_seconds"] and 0 < stages["es"]["cpu_seconds"]
     assert meta["wall_seconds"] >= 0.5 * meta["cpu_seconds"]
     assert meta["threads"]["torch_threads"] == 1 and meta["git_commit"]
+    assert meta["packages"]["numpy"] == np.__version__ and meta["packages"]["torch"] == torch.__version__
+    assert meta["packages"]["stable-baselines3"] == stable_baselines3.__version__
     driver = agents.SACDriver(out / "driver")
     episode = rollout(UTurnEnv(2, "fwd"), driver, seed=0)
     assert episode.termination == driver.meta["termination"]  # result.json is the driver's own nominal run
