@@ -185,7 +185,10 @@ class ESConfig:
     faster progress from a slow actor); the robust starts come after. ``plain_population`` x ``plain_starts``
     (0: ``population`` x ``starts``) is the shape of those plain iterations (and of every iteration of a run
     without ``robust``), :func:`iteration_shape`: as many runs per iteration, spread over more candidates and fewer
-    starts."""
+    starts. ``perturbed_weight`` weighs each envelope start of a robust iteration against a nominal one in a
+    candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; a small weight makes the time
+    on the nominal car the objective and the envelope starts a constraint (a run that leaves the road costs 20-30 s,
+    so a crash still outweighs any time difference, while the perturbed times count for little)."""
 
     iterations: int = 2500
     population: int = 48
@@ -205,6 +208,7 @@ class ESConfig:
     ramp_iterations: int = 0
     plain_population: int = 0
     plain_starts: int = 0
+    perturbed_weight: float = 1.0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -222,6 +226,9 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        value = self.perturbed_weight
+        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"perturbed_weight must be a number >= 0, got {value!r}")
         if self.plain_population % 2:
             raise ValueError(f"plain_population must be even (antithetic pairs), got {self.plain_population}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
@@ -307,6 +314,16 @@ def iteration_starts(rng: np.random.Generator, config: ESConfig, iteration: int 
     models = rng.choice(config.model_pool, size=min(config.models_per_iteration, config.model_pool), replace=False)
     return [(-1 if k < config.nominal_starts else int(models[(k - config.nominal_starts) % len(models)]), seeds[k])
             for k in range(config.starts)]
+
+
+def candidate_costs(costs: np.ndarray, starts: list[tuple[int, int]], perturbed_weight: float) -> np.ndarray:
+    """Each candidate's cost of one iteration: the mean of its ``costs`` (P, K) over the ``starts`` (K, as from
+    :func:`iteration_starts`), an envelope start (pool model >= 0) weighted ``perturbed_weight`` against a start on
+    the cell's own model."""
+    weight = np.array([perturbed_weight if model >= 0 else 1.0 for model, _ in starts])
+    if not weight.any():  # every start perturbed and weight 0: no objective left, fall back to the plain mean
+        weight[:] = 1.0
+    return (costs * weight).sum(axis=1) / weight.sum()  # weight 1: the same bits as costs.mean(axis=1)
 
 
 def centered_ranks(values: np.ndarray) -> np.ndarray:
@@ -456,7 +473,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
                 obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched)
             env_steps += int(vec.steps.sum())
             episodes += vec.num_envs
-        mean_cost = costs.mean(axis=1)
+        mean_cost = candidate_costs(costs, starts, es.perturbed_weight)
         theta = theta + adam.step(es_gradient(eps, mean_cost, es.sigma))
         result = None
         if (iteration + 1) % es.eval_every == 0 or iteration + 1 == es.iterations:

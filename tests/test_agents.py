@@ -305,6 +305,41 @@ def test_the_plain_iterations_can_spread_their_runs_over_more_candidates(tmp_pat
         assert int(state["episodes"]) == 2 * 6 + 4 * 2 and int(state["iteration"]) == 3
 
 
+def test_perturbed_weight_sets_what_a_candidate_is_scored_on():
+    from agents.finetune import ESConfig, candidate_costs
+
+    # two candidates, starts: the nominal car (-1), two pool models; candidate 0 fast on the nominal car but
+    # crashing on model 3, candidate 1 slower there and finishing everything
+    starts = [(-1, 11), (3, 12), (5, 13)]
+    costs = np.array([[8.0, 25.0, 9.0], [8.5, 9.5, 9.0]])
+    assert np.allclose(candidate_costs(costs, starts, 1.0), [42.0 / 3, 27.0 / 3])  # the plain mean
+    assert np.allclose(candidate_costs(costs, starts, 0.1), [(8.0 + 0.1 * 34.0) / 1.2, (8.5 + 0.1 * 18.5) / 1.2])
+    assert np.allclose(candidate_costs(costs, starts, 0.0), [8.0, 8.5])  # the nominal car alone
+    assert np.allclose(candidate_costs(costs, [(0, 1), (1, 2), (2, 3)], 0.0), costs.mean(axis=1))  # nothing left
+    # a crash outweighs the nominal time at 0.1, not at 0: the constraint is the weight
+    assert np.argmin(candidate_costs(costs, starts, 0.1)) == 1 and np.argmin(candidate_costs(costs, starts, 0.0)) == 0
+    for bad in (-0.1, float("nan"), True, "0.1"):
+        with pytest.raises(ValueError, match="perturbed_weight must be a number >= 0"):
+            ESConfig(perturbed_weight=bad).check()
+
+
+def test_a_fine_tuning_scores_its_candidates_with_its_perturbed_weight(tmp_path, monkeypatch):
+    import agents.finetune as ft
+
+    seen = []
+
+    def spy(costs, starts, weight):
+        seen.append((costs.shape, [m >= 0 for m, _ in starts], weight))
+        return candidate_costs(costs, starts, weight)
+
+    candidate_costs = ft.candidate_costs
+    monkeypatch.setattr(ft, "candidate_costs", spy)
+    ft.finetune(4, "fwd", tmp_path / "es", config=ft.ESConfig(
+        iterations=1, population=2, starts=2, plain_iterations=0, eval_every=1, eval_starts=1, model_pool=1,
+        perturbed_weight=0.25), log=lambda _: None)
+    assert seen == [((2, 2), [False, True], 0.25)]  # one robust iteration: the nominal start and a pool model
+
+
 def test_es_gradient_and_adam_descend_a_quadratic():
     from agents.finetune import Adam, centered_ranks, es_gradient
 
