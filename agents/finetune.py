@@ -8,7 +8,8 @@ settle 10-15 % above the optimum and keep 1.4-2.3 m away from every road edge (t
 Here the deterministic actor is improved directly on what the benchmark scores, with no critic in between:
 antithetic evolution strategies (Salimans et al., 2017) over all actor weights, fitness = mean cost over a batch
 of starts (fresh every iteration, the same for the whole population; for the robust drivers drawn with model
-errors, wide starts and sensor noise from an envelope, :class:`ESConfig`):
+errors, wide starts and sensor noise from an envelope, each such start weighted ``perturbed_weight`` against the
+nominal one, :class:`ESConfig`):
 the manoeuvre time of a finished run, ``UNFINISHED_COST - 10 s * distance covered / L`` (20-30 s, worse than any
 finish) of a run that did not finish. Centered-rank fitness shaping, Adam. Every ``eval_every`` iterations the mean
 weights are evaluated like the SAC training does (nominal start + seeded randomised starts, the float32 torch
@@ -186,9 +187,10 @@ class ESConfig:
     (0: ``population`` x ``starts``) is the shape of those plain iterations (and of every iteration of a run
     without ``robust``), :func:`iteration_shape`: as many runs per iteration, spread over more candidates and fewer
     starts. ``perturbed_weight`` weighs each envelope start of a robust iteration against a nominal one in a
-    candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; a small weight makes the time
+    candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; the default 0.1 makes the time
     on the nominal car the objective and the envelope starts a constraint (a run that leaves the road costs 20-30 s,
-    so a crash still outweighs any time difference, while the perturbed times count for little)."""
+    so a crash still outweighs any time difference, while the perturbed times count for little; README findings:
+    nearer the optimum than the plain mean, as robust)."""
 
     iterations: int = 2500
     population: int = 48
@@ -208,7 +210,7 @@ class ESConfig:
     ramp_iterations: int = 0
     plain_population: int = 0
     plain_starts: int = 0
-    perturbed_weight: float = 1.0
+    perturbed_weight: float = 0.1
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -182,8 +183,6 @@ MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {
 
 @pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
 def test_shipped_default_driver_was_made_with_the_default_candidates(tyre, layout):
-    from dataclasses import asdict
-
     from agents.pipeline import Selection
 
     meta = _meta(tyre, layout)
@@ -228,6 +227,24 @@ def test_shipped_default_driver_is_what_the_one_command_made_and_is_robust(tyre,
         assert 0 < len(failed) <= allowed, failed
         pytest.xfail(reason)
     assert failed == []  # every run of the robustness set
+
+
+#: Default drivers made before meta.json recorded the settings of its run (agents.pipeline): by the one command of
+#: that time, whose ES stage weighed every start alike (ESConfig.perturbed_weight 1, the default until it became
+#: 0.1). Each is to be re-made by today's command; the entry goes when it is.
+MADE_WITH_AN_EARLIER_RECIPE = "made with perturbed_weight 1, the ES default before 0.1; to be re-made"
+
+
+@pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
+def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
+    from agents.finetune import ESConfig
+
+    meta = _meta(tyre, layout)
+    if "settings" not in meta:
+        pytest.xfail(MADE_WITH_AN_EARLIER_RECIPE)
+    seed = meta.get("kept_seed", meta["seed"])
+    assert meta["settings"]["es"] == json.loads(json.dumps(asdict(ESConfig(seed=seed))))
+    assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))
 
 
 def test_every_cell_ships_both_pure_rl_driver_families():

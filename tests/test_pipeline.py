@@ -66,6 +66,8 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     assert meta["threads"]["torch_threads"] == 1 and meta["git_commit"]
     assert meta["packages"]["numpy"] == np.__version__ and meta["packages"]["torch"] == torch.__version__
     assert meta["packages"]["stable-baselines3"] == stable_baselines3.__version__
+    assert meta["settings"]["es"]["iterations"] == 2 and meta["settings"]["es"]["population"] == 4
+    assert meta["settings"]["sac"]["timesteps"] == 400 and meta["settings"]["sac"]["tyre"] == 2
     driver = agents.SACDriver(out / "driver")
     episode = rollout(UTurnEnv(2, "fwd"), driver, seed=0)
     assert episode.termination == driver.meta["termination"]  # result.json is the driver's own nominal run
