@@ -122,7 +122,9 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for tyre, layout in CELLS:
         meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
-        made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
+        notes = ([] if "selection" in meta else ["one candidate, before the screen"]) + (
+            [] if "settings" in meta else ["ES perturbed weight 1, before 0.1"])
+        made = (f"`{meta['command']}`" + (f" ({'; '.join(notes)})" if notes else "")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
         row = rows.get((tyre, layout))
@@ -222,8 +224,12 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=Path, default=Path("runs"), help="folder of the run folders (default runs/)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
+    parser.add_argument("--shipped-only", action="store_true",
+                        help="only <out>/shipped.md (from the shipped drivers' meta.json and the results files), "
+                             "leaving training.md as it is: for a checkout without the runs")
     args = parser.parse_args(argv)
-    print(report(args.runs, args.out))
+    if not args.shipped_only:
+        print(report(args.runs, args.out))
     print(shipped(args.out))
     return 0
 
