@@ -190,7 +190,7 @@ class ESConfig:
     candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; the default 0.1 makes the time
     on the nominal car the objective and the envelope starts a constraint (a run that leaves the road costs 20-30 s,
     so a crash still outweighs any time difference, while the perturbed times count for little; README findings:
-    nearer the optimum than the plain mean, as robust)."""
+    nearer the optimum than the plain mean, about as robust)."""
 
     iterations: int = 2500
     population: int = 48
