@@ -11,8 +11,8 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    80k steps, and its ES then stayed at 0 % finished.
 2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
    fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
-   from :data:`agents.finetune.TRAINING_ENVELOPE` (the time on the nominal car the objective, crashes on the
-   envelope the constraint: ``ESConfig.perturbed_weight``). Its kept actor is the default driver (variant ``sac-es``).
+   from :data:`agents.finetune.TRAINING_ENVELOPE` (``ESConfig.perturbed_weight`` weighs them against the nominal
+   start). Its kept actor is the default driver (variant ``sac-es``).
 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
 steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.

@@ -229,10 +229,9 @@ def test_shipped_default_driver_is_what_the_one_command_made_and_is_robust(tyre,
     assert failed == []  # every run of the robustness set
 
 
-#: Default drivers made before meta.json recorded the settings of its run (agents.pipeline): by the one command of
-#: that time, whose ES stage weighed every start alike (ESConfig.perturbed_weight 1, the default until it became
-#: 0.1). Each is to be re-made by today's command; the entry goes when it is.
-MADE_WITH_AN_EARLIER_RECIPE = "made with perturbed_weight 1, the ES default before 0.1; to be re-made"
+#: Default drivers made before meta.json recorded the settings of their run (agents.pipeline): their settings can
+#: only be read from the command and the commit. A driver shipped since is checked against today's defaults.
+MADE_BEFORE_THE_SETTINGS_RECORD = "made before meta.json recorded the run's settings"
 
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
@@ -241,7 +240,7 @@ def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
 
     meta = _meta(tyre, layout)
     if "settings" not in meta:
-        pytest.xfail(MADE_WITH_AN_EARLIER_RECIPE)
+        pytest.xfail(MADE_BEFORE_THE_SETTINGS_RECORD)
     seed = meta.get("kept_seed", meta["seed"])
     assert meta["settings"]["es"] == json.loads(json.dumps(asdict(ESConfig(seed=seed))))
     assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))

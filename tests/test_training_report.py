@@ -20,10 +20,8 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
     line = next(x for x in text.splitlines() if x.startswith("| 3-fwd |"))
     meta = json.loads((agents.model_folder(3, "fwd") / "meta.json").read_text())
     made = f"`{meta['command']}`" if meta.get("from_scratch") else "hand-made chain (legacy)"
-    notes = [] if "selection" in meta else ["one candidate, before the screen"]  # made before the screen: said so
-    if "settings" not in meta:  # made before meta.json recorded the settings: by the earlier ES weighting
-        notes.append("ES perturbed weight 1, before 0.1")
-    made += f" ({'; '.join(notes)})" if notes else ""
+    if "selection" not in meta:  # made by the one command before it screened candidates: said so
+        made += " (one candidate, before the screen)"
     assert line.startswith(f"| 3-fwd | {made} | +1.23 |"), line
     assert line.endswith("| 19/20 | 45/50 | +1.43 | +2.50 / DNF (off_road) |"), line
     assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
