@@ -152,7 +152,8 @@ def thread_settings(torch_threads: int) -> dict[str, Any]:
 
 
 #: The packages whose versions a driver's meta.json records: the same command, seed and commit give the same driver
-#: bit for bit only on the same versions (a newer numpy or torch moves a rollout by ~1e-8 s, and ES amplifies that).
+#: bit for bit only on the same versions (another set of versions moved a nominal rollout of a shipped actor, and ES
+#: can amplify that).
 RECORDED_PACKAGES = ("numpy", "scipy", "casadi", "torch", "gymnasium", "stable-baselines3")
 
 

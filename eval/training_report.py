@@ -122,8 +122,7 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for tyre, layout in CELLS:
         meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
-        notes = [] if "selection" in meta else ["one candidate, before the screen"]
-        made = (f"`{meta['command']}`" + (f" ({'; '.join(notes)})" if notes else "")
+        made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
         row = rows.get((tyre, layout))

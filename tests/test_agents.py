@@ -343,12 +343,12 @@ def test_a_fine_tuning_scores_its_candidates_with_its_perturbed_weight(tmp_path,
     import agents.finetune as ft
 
     seen = []
+    candidate_costs = ft.candidate_costs  # the real one, called by the spy
 
     def spy(costs, starts, weight):
         seen.append((costs.shape, [m >= 0 for m, _ in starts], weight))
         return candidate_costs(costs, starts, weight)
 
-    candidate_costs = ft.candidate_costs
     monkeypatch.setattr(ft, "candidate_costs", spy)
     ft.finetune(4, "fwd", tmp_path / "es", config=ft.ESConfig(
         iterations=1, population=2, starts=2, plain_iterations=0, eval_every=1, eval_starts=1, model_pool=1,
