@@ -187,10 +187,10 @@ class ESConfig:
     (0: ``population`` x ``starts``) is the shape of those plain iterations (and of every iteration of a run
     without ``robust``), :func:`iteration_shape`: as many runs per iteration, spread over more candidates and fewer
     starts. ``perturbed_weight`` weighs each envelope start of a robust iteration against a nominal one in a
-    candidate's cost (:func:`candidate_costs`): 1 (the default) is the plain mean over the starts; a small weight
-    such as 0.1 makes the time on the nominal car the objective and the envelope starts a constraint (a run that
-    leaves the road costs 20-30 s, so a crash still outweighs any time difference, while the perturbed times count
-    for little; README findings: nearer the optimum, a little less robust)."""
+    candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; the default 0.1 makes the time
+    on the nominal car the objective and the envelope starts a constraint (a run that leaves the road costs 20-30 s,
+    so a crash still outweighs any time difference, while the perturbed times count for little; README findings:
+    nearer the optimum; with ``eval_corners`` as robust as the plain mean)."""
 
     iterations: int = 2500
     population: int = 48
@@ -206,11 +206,11 @@ class ESConfig:
     models_per_iteration: int = 2
     nominal_starts: int = 1
     plain_iterations: int = 1200
-    eval_corners: bool = False
+    eval_corners: bool = True
     ramp_iterations: int = 0
     plain_population: int = 0
     plain_starts: int = 0
-    perturbed_weight: float = 1.0
+    perturbed_weight: float = 0.1
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
