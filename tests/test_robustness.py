@@ -79,3 +79,30 @@ def test_every_case_starts_on_the_road():
     for case in robustness_set():
         env = case.env(4, "rwd")
         env.reset(seed=case.seed, options=case.options)  # a start off the road would raise
+
+
+def test_the_envelope_draw_is_inside_the_envelope_and_apart_from_every_other_seed():
+    from agents.finetune import validation_cases
+    from uturn_env.robustness import envelope_draw
+
+    draw = envelope_draw(300)
+    assert len(draw) == 300 and envelope_draw(40) == draw[:40]  # a larger draw extends a smaller one
+    wide = {"speed_noise": 2.0, "offset_noise": 1.0, "heading_noise": 0.1}
+    for c in draw:
+        m = c.model
+        assert abs(m.mass_scale - 1) <= 0.1 and abs(m.inertia_scale - 1) <= 0.1 and abs(m.friction_scale - 1) <= 0.05
+        assert c.options == pytest.approx(wide) and c.obs_noise == 0.01
+    scales = np.array([[c.model.mass_scale, c.model.inertia_scale, c.model.friction_scale] for c in draw])
+    # uniform in the box: each scale's mean near 1 (std of the mean of 300 uniforms: half-width / 30) and its
+    # extremes near the box edges
+    assert np.allclose(scales.mean(axis=0), 1.0, atol=3 * np.array([0.1, 0.1, 0.05]) / 30)
+    assert np.all(scales.max(axis=0) > 1 + 0.95 * np.array([0.1, 0.1, 0.05]))
+    assert np.all(scales.min(axis=0) < 1 - 0.95 * np.array([0.1, 0.1, 0.05]))
+    seeds = {c.seed for c in draw}
+    assert len(seeds) == 300
+    assert not seeds & {c.seed for c in robustness_set()}
+    assert not seeds & {c.seed for c in validation_cases(1000, corners=ENVELOPE)}
+    assert max(seeds) < 10**6  # the training starts' seeds are 10^6 and up (agents.finetune.iteration_starts)
+    for bad in (0, -3, 2.0, True):
+        with pytest.raises(ValueError, match="count must be an integer >= 1"):
+            envelope_draw(bad)

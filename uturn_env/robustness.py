@@ -15,6 +15,12 @@ drives.
 * ``mixed``: 12 models drawn uniformly inside the box, each from a wide start, with sensor noise (seeds 400-411).
 
 Training draws its own cases from an envelope (``agents``), with other seeds, so the test set stays unseen.
+
+50 fixed runs are a small sample of the envelope: a driver can finish all of them and still leave the road on
+other cars and starts inside it. :func:`envelope_draw` is the larger check (``python -m eval.envelope_draw``):
+``count`` runs of the ``mixed`` kind (a model drawn uniformly in the box, a start from the doubled box, sensor
+noise) with seeds ``DRAW_SEED`` + k, disjoint from the set above, from the kept-actor validation of training
+(1000 + k, 2000 + k) and from the training starts (10^6 and up).
 """
 
 from __future__ import annotations
@@ -130,3 +136,16 @@ def robustness_set(envelope: Envelope = ENVELOPE) -> list[Case]:
 
 ROBUSTNESS_CASES = len(robustness_set())
 
+
+DRAW_SEED = 3000  # first seed of envelope_draw (module docstring: disjoint from every other seed range)
+
+
+def envelope_draw(count: int, envelope: Envelope = ENVELOPE) -> list[Case]:
+    """``count`` runs drawn from the whole envelope: run k is a model uniform in the box (its own generator,
+    seeded ``[DRAW_SEED + k, 31]``, so the first runs of a larger draw are those of a smaller one), a start
+    uniform in ``envelope.start_options()`` (reset seed ``DRAW_SEED + k``) and ``envelope.obs_noise``."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"count must be an integer >= 1, got {count!r}")
+    wide = envelope.start_options()
+    return [Case("draw", envelope.sample_model(np.random.default_rng([DRAW_SEED + k, 31])), DRAW_SEED + k,
+                 dict(wide), envelope.obs_noise) for k in range(count)]

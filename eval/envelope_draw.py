@@ -1,0 +1,117 @@
+"""The shipped drivers on a large fresh draw from the robustness envelope, beyond the 50 fixed runs.
+
+    python -m eval.envelope_draw                          # the 12 default drivers, 200 runs each -> results/
+    python -m eval.envelope_draw --cells 4-awd --cases 500
+    python -m eval.envelope_draw --cells 4-awd --folder runs/tyre4_awd/driver --out /tmp/check   # a new driver
+
+The leaderboard's robustness set (:func:`uturn_env.robustness.robustness_set`) is 50 fixed runs; a driver that
+finishes all 50 can still leave the road elsewhere in the envelope, and the kept actor of a training run is chosen
+among many on cases of the same kind. This is the check on runs nobody trained or chose on:
+:func:`uturn_env.robustness.envelope_draw` (``--cases`` runs of the hardest kind, a model uniform in the box of
+mass and yaw inertia +-10 % and tyre D +-5 %, a start from twice the ``RANDOM_START`` box, 1 % sensor noise; seeds
+disjoint from every other range). Per cell: runs finished, the finish rate with its exact (Clopper-Pearson) 95 %
+interval, and every run that did not finish (its model and how it ended).
+
+Writes ``<out>/envelope_draw.json`` (one row per cell; a run on some ``--cells`` replaces those rows and keeps the
+others) and ``<out>/envelope_draw.md``, atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from scipy import stats  # noqa: E402
+
+from eval.leaderboard import RESULTS, parse_cells, robustness_runs  # noqa: E402
+from uturn_env.files import write_atomic  # noqa: E402
+from uturn_env.paper import CELLS  # noqa: E402
+from uturn_env.robustness import ENVELOPE, envelope_draw  # noqa: E402
+
+CASES = 200  # runs per cell by default
+JSON, MARKDOWN = "envelope_draw.json", "envelope_draw.md"
+
+
+def finish_interval(finished: int, cases: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) ``level`` interval of a finish rate from ``finished`` of ``cases`` runs."""
+    if not (isinstance(cases, int) and cases >= 1 and isinstance(finished, int) and 0 <= finished <= cases):
+        raise ValueError(f"need 0 <= finished <= cases, cases >= 1 (integers), got {finished!r} of {cases!r}")
+    tail = (1.0 - level) / 2.0
+    low = 0.0 if finished == 0 else float(stats.beta.ppf(tail, finished, cases - finished + 1))
+    high = 1.0 if finished == cases else float(stats.beta.ppf(1.0 - tail, finished + 1, cases - finished))
+    return low, high
+
+
+def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str) -> dict[str, Any]:
+    """``driver`` on the first ``cases`` runs of the envelope draw of one cell."""
+    draw = envelope_draw(cases)
+    episodes = robustness_runs(driver, tyre, layout, draw)
+    finished = sum(ep.finished for ep in episodes)
+    low, high = finish_interval(finished, cases)
+    failures = [{"seed": case.seed, "model": case.model.name, "mass_scale": case.model.mass_scale,
+                 "inertia_scale": case.model.inertia_scale, "friction_scale": case.model.friction_scale,
+                 "termination": ep.termination} for case, ep in zip(draw, episodes) if not ep.finished]
+    return {"tyre": tyre, "layout": layout, "driver": name, "cases": cases, "finished": finished,
+            "finish_rate": finished / cases, "ci95": [low, high], "failures": failures}
+
+
+def to_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = ["# The drivers on a fresh draw from the robustness envelope", "",
+             "Written by `python -m eval.envelope_draw` (see its docstring). Each run: a model uniform in the box "
+             f"(mass and yaw inertia +-{ENVELOPE.mass:.0%}, tyre D +-{ENVELOPE.friction:.0%}), a start from "
+             f"{ENVELOPE.start_scale:g} x the `RANDOM_START` box, sensor noise {ENVELOPE.obs_noise:g}; none of these "
+             "runs is in the robustness set, the training or the choice of the kept actor. Interval: exact 95 % "
+             "(Clopper-Pearson).", "",
+             "| cell | driver | finished | finish rate [%] (95 % interval) | runs not finished: mass / inertia / D "
+             "[%] (how) |", "|---|---|---:|---|---|"]
+    for r in rows:
+        fails = "; ".join(f"{100 * (f['mass_scale'] - 1):+.0f} / {100 * (f['inertia_scale'] - 1):+.0f} / "
+                          f"{100 * (f['friction_scale'] - 1):+.1f} ({f['termination']})" for f in r["failures"])
+        lines.append(f"| {r['tyre']}-{r['layout']} | {r['driver']} | {r['finished']}/{r['cases']} | "
+                     f"{100 * r['finish_rate']:.1f} ({100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}) | "
+                     f"{fails or '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    import agents
+
+    p = argparse.ArgumentParser(prog="python -m eval.envelope_draw", description=__doc__.split("\n\n")[0])
+    p.add_argument("--cells", default="all", help="cells, e.g. 4-awd,1-fwd or all (default)")
+    p.add_argument("--cases", type=int, default=CASES, help=f"runs per cell (default {CASES})")
+    p.add_argument("--variant", default=agents.DEFAULT_VARIANT, choices=agents.VARIANTS,
+                   help=f"which shipped driver (default {agents.DEFAULT_VARIANT})")
+    p.add_argument("--folder", type=Path, help="a driver folder to check instead of the shipped one (one cell)")
+    p.add_argument("--out", type=Path, default=RESULTS, help="where envelope_draw.{md,json} go (default results/)")
+    args = p.parse_args(argv)
+    try:
+        cells = parse_cells(args.cells)
+    except ValueError as err:
+        p.error(str(err))
+    if args.cases < 1:
+        p.error(f"--cases must be an integer >= 1, got {args.cases}")
+    if args.folder is not None and len(cells) != 1:
+        p.error(f"--folder checks one driver: give one cell in --cells, got {len(cells)}")
+    path = args.out / JSON
+    kept = {(r["tyre"], r["layout"]): r for r in json.loads(path.read_text())} if path.exists() else {}
+    for tyre, layout in cells:
+        if args.folder is not None:
+            driver, name = agents.SACDriver(args.folder), str(args.folder)
+        else:
+            driver, name = agents.load(tyre, layout, args.variant), args.variant
+        row = draw_row(tyre, layout, driver, args.cases, name)
+        kept[tyre, layout] = row
+        print(f"tyre {tyre} {layout}: {name} finished {row['finished']}/{row['cases']}", flush=True)
+    rows = [kept[cell] for cell in CELLS if cell in kept]
+    write_atomic(path, json.dumps(rows, indent=2))
+    write_atomic(args.out / MARKDOWN, to_markdown(rows))
+    print(f"wrote {args.out / MARKDOWN}")
+
+
+if __name__ == "__main__":
+    main()

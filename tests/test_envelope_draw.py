@@ -1,0 +1,56 @@
+"""``python -m eval.envelope_draw``: the exact finish-rate interval against its closed forms and scipy's binomial
+test, and the command on a tiny draw (its rows against the runs themselves, and a run on one cell keeping the
+others)."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from eval.envelope_draw import finish_interval, main
+from eval.leaderboard import robustness_runs
+from uturn_env.robustness import envelope_draw
+
+
+def test_finish_interval_closed_forms_and_scipy():
+    for n in (1, 7, 50, 200):
+        # all finished: the lower end solves p^n = 0.025; none: the upper end solves (1 - p)^n = 0.025
+        assert finish_interval(n, n) == pytest.approx((0.025 ** (1 / n), 1.0))
+        assert finish_interval(0, n) == pytest.approx((0.0, 1 - 0.025 ** (1 / n)))
+        for k in range(0, n + 1, max(1, n // 5)):
+            ci = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact")
+            assert finish_interval(k, n) == pytest.approx((ci.low, ci.high), abs=1e-9)
+    for finished, cases in ((3, 2), (-1, 5), (1, 0), (1.0, 2)):
+        with pytest.raises(ValueError, match="need 0 <= finished <= cases"):
+            finish_interval(finished, cases)  # type: ignore[arg-type]
+
+
+class _Hold:
+    """Full throttle, wheel straight: leaves the road at the arc (or stalls), never finishes."""
+
+    def __call__(self, obs):
+        return np.array([0.0, 1.0], dtype=np.float32)
+
+
+def test_the_command_counts_the_runs_and_keeps_the_other_cells(tmp_path, monkeypatch):
+    import agents
+
+    cases = 3
+    shipped = agents.model_folder(4, "awd")
+    main(["--cells", "4-awd", "--cases", str(cases), "--folder", str(shipped), "--out", str(tmp_path)])
+    monkeypatch.setattr(agents, "load", lambda tyre, layout, variant="sac-es": _Hold())
+    main(["--cells", "1-fwd", "--cases", str(cases), "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "envelope_draw.json").read_text())
+    assert [(r["tyre"], r["layout"]) for r in rows] == [(1, "fwd"), (4, "awd")]  # cell order, both kept
+    held, default = rows
+    episodes = robustness_runs(agents.SACDriver(shipped), 4, "awd", envelope_draw(cases))
+    assert default["finished"] == sum(e.finished for e in episodes) and default["cases"] == cases
+    assert [f["seed"] for f in default["failures"]] == [c.seed for c, e in zip(envelope_draw(cases), episodes)
+                                                        if not e.finished]
+    assert held["finished"] == 0 and len(held["failures"]) == cases
+    assert held["ci95"] == pytest.approx([0.0, 1 - 0.025 ** (1 / cases)])
+    text = (tmp_path / "envelope_draw.md").read_text()
+    assert "| 1-fwd | sac-es | 0/3 |" in text and "| 4-awd |" in text
+    with pytest.raises(SystemExit):
+        main(["--cells", "4-awd,1-fwd", "--folder", str(shipped), "--out", str(tmp_path)])
