@@ -10,7 +10,8 @@ among many on cases of the same kind. This is the check on runs nobody trained o
 :func:`uturn_env.robustness.envelope_draw` (``--cases`` runs of the hardest kind, a model uniform in the box of
 mass and yaw inertia +-10 % and tyre D +-5 %, a start from twice the ``RANDOM_START`` box, 1 % sensor noise; seeds
 disjoint from every other range). Per cell: runs finished, the finish rate with its exact (Clopper-Pearson) 95 %
-interval, and every run that did not finish (its model and how it ended).
+interval, every run that did not finish (its model and how it ended), and the digest of the driver's weights
+(``eval.training_report`` shows a row measured on other weights than the shipped ones as stale).
 
 Writes ``<out>/envelope_draw.json`` (one row per cell; a run on some ``--cells`` replaces those rows and keeps the
 others) and ``<out>/envelope_draw.md``, atomically.
@@ -19,6 +20,7 @@ others) and ``<out>/envelope_draw.md``, atomically.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -47,8 +49,14 @@ def finish_interval(finished: int, cases: int, level: float = 0.95) -> tuple[flo
     return low, high
 
 
-def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str) -> dict[str, Any]:
-    """``driver`` on the first ``cases`` runs of the envelope draw of one cell."""
+def weights_digest(folder: Path) -> str:
+    """sha256 of a driver folder's weights (``policy.pt``): which driver a row was measured on."""
+    return hashlib.sha256((Path(folder) / "policy.pt").read_bytes()).hexdigest()
+
+
+def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str, folder: Path | None = None) -> dict[str, Any]:
+    """``driver`` on the first ``cases`` runs of the envelope draw of one cell (``folder``: where its weights are,
+    recorded by digest)."""
     draw = envelope_draw(cases)
     episodes = robustness_runs(driver, tyre, layout, draw)
     finished = sum(ep.finished for ep in episodes)
@@ -56,7 +64,8 @@ def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str) -> dict
     failures = [{"seed": case.seed, "model": case.model.name, "mass_scale": case.model.mass_scale,
                  "inertia_scale": case.model.inertia_scale, "friction_scale": case.model.friction_scale,
                  "termination": ep.termination} for case, ep in zip(draw, episodes) if not ep.finished]
-    return {"tyre": tyre, "layout": layout, "driver": name, "cases": cases, "finished": finished,
+    return {"tyre": tyre, "layout": layout, "driver": name,
+            "weights": weights_digest(folder) if folder is not None else None, "cases": cases, "finished": finished,
             "finish_rate": finished / cases, "ci95": [low, high], "failures": failures}
 
 
@@ -101,10 +110,10 @@ def main(argv: list[str] | None = None) -> None:
     kept = {(r["tyre"], r["layout"]): r for r in json.loads(path.read_text())} if path.exists() else {}
     for tyre, layout in cells:
         if args.folder is not None:
-            driver, name = agents.SACDriver(args.folder), str(args.folder)
+            folder, name = args.folder, str(args.folder)
         else:
-            driver, name = agents.load(tyre, layout, args.variant), args.variant
-        row = draw_row(tyre, layout, driver, args.cases, name)
+            folder, name = agents.model_folder(tyre, layout, args.variant), args.variant
+        row = draw_row(tyre, layout, agents.SACDriver(folder), args.cases, name, folder)
         kept[tyre, layout] = row
         print(f"tyre {tyre} {layout}: {name} finished {row['finished']}/{row['cases']}", flush=True)
     rows = [kept[cell] for cell in CELLS if cell in kept]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from eval.envelope_draw import finish_interval, main
+from eval.envelope_draw import finish_interval, main, weights_digest
 from eval.leaderboard import robustness_runs
 from uturn_env.robustness import envelope_draw
 
@@ -39,15 +39,18 @@ def test_the_command_counts_the_runs_and_keeps_the_other_cells(tmp_path, monkeyp
     cases = 3
     shipped = agents.model_folder(4, "awd")
     main(["--cells", "4-awd", "--cases", str(cases), "--folder", str(shipped), "--out", str(tmp_path)])
-    monkeypatch.setattr(agents, "load", lambda tyre, layout, variant="sac-es": _Hold())
+    monkeypatch.setattr(agents, "SACDriver", lambda folder: _Hold())
     main(["--cells", "1-fwd", "--cases", str(cases), "--out", str(tmp_path)])
     rows = json.loads((tmp_path / "envelope_draw.json").read_text())
     assert [(r["tyre"], r["layout"]) for r in rows] == [(1, "fwd"), (4, "awd")]  # cell order, both kept
     held, default = rows
+    monkeypatch.undo()
     episodes = robustness_runs(agents.SACDriver(shipped), 4, "awd", envelope_draw(cases))
     assert default["finished"] == sum(e.finished for e in episodes) and default["cases"] == cases
     assert [f["seed"] for f in default["failures"]] == [c.seed for c, e in zip(envelope_draw(cases), episodes)
                                                         if not e.finished]
+    assert default["weights"] == weights_digest(shipped)  # which weights the row was measured on
+    assert held["weights"] == weights_digest(agents.model_folder(1, "fwd"))
     assert held["finished"] == 0 and len(held["failures"]) == cases
     assert held["ci95"] == pytest.approx([0.0, 1 - 0.025 ** (1 / cases)])
     text = (tmp_path / "envelope_draw.md").read_text()

@@ -3,6 +3,7 @@
 import json
 
 import agents
+from eval.envelope_draw import weights_digest
 from eval.training_report import shipped
 
 
@@ -16,6 +17,13 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
                                                      "driver": {"runs": {
                                                          "0.95": {"termination": "finished", "gap_pct": 2.5},
                                                          "1.05": {"termination": "off_road", "gap_pct": None}}}}]))
+    (tmp_path / "envelope_draw.json").write_text(json.dumps([
+        {"tyre": 3, "layout": "fwd", "driver": agents.DEFAULT_VARIANT, "cases": 200, "finished": 197,
+         "weights": weights_digest(agents.model_folder(3, "fwd"))},
+        {"tyre": 3, "layout": "fwd", "driver": "sac", "cases": 200, "finished": 12,
+         "weights": weights_digest(agents.model_folder(3, "fwd", "sac"))},  # not the default's
+        {"tyre": 1, "layout": "awd", "driver": agents.DEFAULT_VARIANT, "cases": 200, "finished": 200,
+         "weights": weights_digest(agents.model_folder(1, "fwd"))}]))  # measured on other weights
     text = shipped(tmp_path, tmp_path)
     line = next(x for x in text.splitlines() if x.startswith("| 3-fwd |"))
     meta = json.loads((agents.model_folder(3, "fwd") / "meta.json").read_text())
@@ -23,10 +31,12 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
     if "selection" not in meta:  # made by the one command before it screened candidates: said so
         made += " (one candidate, before the screen)"
     assert line.startswith(f"| 3-fwd | {made} | +1.23 |"), line
-    assert line.endswith("| 19/20 | 45/50 | +1.43 | +2.50 / DNF (off_road) |"), line
+    assert line.endswith("| 19/20 | 45/50 | 197/200 | +1.43 | +2.50 / DNF (off_road) |"), line
     assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
-    # a cell without leaderboard or grip results says so instead of inventing a number
-    assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith("| - | - | - | - |")
+    # a cell without leaderboard or grip results says so instead of inventing a number, and a draw measured on
+    # other weights than the shipped ones is not shown as theirs
+    assert next(x for x in text.splitlines() if x.startswith("| 1-awd |")).endswith(
+        "| - | - | stale (other weights) | - | - |")
 
 
 def test_a_run_of_candidates_is_drawn_from_its_kept_one_after_the_others_screen(tmp_path):
