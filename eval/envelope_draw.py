@@ -10,8 +10,10 @@ among many on cases of the same kind. This is the check on runs nobody trained o
 :func:`uturn_env.robustness.envelope_draw` (``--cases`` runs of the hardest kind, a model uniform in the box of
 mass and yaw inertia +-10 % and tyre D +-5 %, a start from twice the ``RANDOM_START`` box, 1 % sensor noise; seeds
 disjoint from every other range). Per cell: runs finished, the finish rate with its exact (Clopper-Pearson) 95 %
-interval, every run that did not finish (its model and how it ended), and the digest of the driver's weights
-(``eval.training_report`` shows a row measured on other weights than the shipped ones as stale).
+interval, every run that did not finish (its model and how it ended), what those runs have in common (the mean
+model errors and start conditions of the failed and of the finished runs, pooled over the cells), and the digest
+of the driver's weights (``eval.training_report`` shows a row measured on other weights than the shipped ones as
+stale).
 
 Writes ``<out>/envelope_draw.json`` (one row per cell; a run on some ``--cells`` replaces those rows and keeps the
 others) and ``<out>/envelope_draw.md``, atomically.
@@ -28,12 +30,15 @@ from typing import Any
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from eval.leaderboard import RESULTS, parse_cells, robustness_runs  # noqa: E402
+from uturn_env.dynamics import ALPHA, SN, V  # noqa: E402
+from uturn_env.env import START_SPEED  # noqa: E402
 from uturn_env.files import write_atomic  # noqa: E402
 from uturn_env.paper import CELLS  # noqa: E402
-from uturn_env.robustness import ENVELOPE, envelope_draw  # noqa: E402
+from uturn_env.robustness import ENVELOPE, Case, envelope_draw  # noqa: E402
 
 CASES = 200  # runs per cell by default
 JSON, MARKDOWN = "envelope_draw.json", "envelope_draw.md"
@@ -69,6 +74,34 @@ def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str, folder:
             "finish_rate": finished / cases, "ci95": [low, high], "failures": failures}
 
 
+def start_conditions(tyre: int, layout: str, cases: list[Case]) -> np.ndarray:
+    """(speed - the Table 3 speed [m/s], lateral offset sn [m], heading alpha [rad]) of each case's start (its
+    reset, without driving)."""
+    out = []
+    for case in cases:
+        env = case.env(tyre, layout)
+        env.reset(seed=case.seed, options=case.options)
+        state = env.unwrapped.state
+        out.append((state[V] - START_SPEED, state[SN], state[ALPHA]))
+    return np.array(out)
+
+
+def conditions(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Model errors [%] and start conditions of every run of ``rows``, pooled, split into ``finished`` and
+    ``failed`` (columns: mass, inertia, D [%], start speed [m/s], offset [m], heading [rad])."""
+    out: dict[str, list[np.ndarray]] = {"finished": [], "failed": []}
+    for r in rows:
+        draw = envelope_draw(r["cases"])
+        failed = {f["seed"] for f in r["failures"]}
+        starts = start_conditions(r["tyre"], r["layout"], draw)
+        for case, start in zip(draw, starts):
+            m = case.model
+            values = np.array([100 * (m.mass_scale - 1), 100 * (m.inertia_scale - 1), 100 * (m.friction_scale - 1),
+                               *start])
+            out["failed" if case.seed in failed else "finished"].append(values)
+    return {k: np.array(v).reshape(-1, 6) for k, v in out.items()}
+
+
 def to_markdown(rows: list[dict[str, Any]]) -> str:
     lines = ["# The drivers on a fresh draw from the robustness envelope", "",
              "Written by `python -m eval.envelope_draw` (see its docstring). Each run: a model uniform in the box "
@@ -84,6 +117,16 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
         lines.append(f"| {r['tyre']}-{r['layout']} | {r['driver']} | {r['finished']}/{r['cases']} | "
                      f"{100 * r['finish_rate']:.1f} ({100 * r['ci95'][0]:.1f}-{100 * r['ci95'][1]:.1f}) | "
                      f"{fails or '-'} |")
+    pooled = conditions(rows)
+    lines += ["", "## What the runs that did not finish have in common", "",
+              "Mean over all cells above of the model errors and the start (speed against the Table 3 start's, "
+              "lateral offset sn, heading alpha), of the runs that finished and of those that did not.", "",
+              "| runs | count | mass [%] | yaw inertia [%] | tyre D [%] | start speed [m/s] | offset [m] | "
+              "heading [rad] |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for key, values in pooled.items():
+        means = " | ".join("-" if not len(values) else f"{x:+.{d}f}"
+                           for x, d in zip(values.mean(axis=0) if len(values) else [0] * 6, (1, 1, 1, 2, 2, 3)))
+        lines.append(f"| {key} | {len(values)} | {means} |")
     return "\n".join(lines) + "\n"
 
 

@@ -55,5 +55,16 @@ def test_the_command_counts_the_runs_and_keeps_the_other_cells(tmp_path, monkeyp
     assert held["ci95"] == pytest.approx([0.0, 1 - 0.025 ** (1 / cases)])
     text = (tmp_path / "envelope_draw.md").read_text()
     assert "| 1-fwd | sac-es | 0/3 |" in text and "| 4-awd |" in text
+    failed = len(held["failures"]) + len(default["failures"])
+    assert f"| failed | {failed} |" in text and f"| finished | {2 * cases - failed} |" in text
     with pytest.raises(SystemExit):
         main(["--cells", "4-awd,1-fwd", "--folder", str(shipped), "--out", str(tmp_path)])
+
+
+def test_start_conditions_are_the_resets_of_the_doubled_box():
+    from eval.envelope_draw import start_conditions
+
+    starts = start_conditions(2, "fwd", envelope_draw(60))
+    half = np.array([2.0, 1.0, 0.1])  # twice RANDOM_START: speed +-2 m/s, offset +-1 m, heading +-0.1 rad
+    assert np.all(np.abs(starts) <= half) and np.all(starts.max(axis=0) > 0.8 * half)
+    assert np.all(starts.min(axis=0) < -0.8 * half)
