@@ -3,6 +3,7 @@
     python -m eval.envelope_draw                          # the 12 default drivers, 200 runs each -> results/
     python -m eval.envelope_draw --cells 4-awd --cases 500
     python -m eval.envelope_draw --cells 4-awd --folder runs/tyre4_awd/driver --out /tmp/check   # a new driver
+    python -m eval.envelope_draw --report-only            # envelope_draw.md again from envelope_draw.json
 
 The leaderboard's robustness set (:func:`uturn_env.robustness.robustness_set`) is 50 fixed runs; a driver that
 finishes all 50 can still leave the road elsewhere in the envelope, and the kept actor of a training run is chosen
@@ -81,7 +82,8 @@ def start_conditions(tyre: int, layout: str, cases: list[Case]) -> np.ndarray:
     for case in cases:
         env = case.env(tyre, layout)
         env.reset(seed=case.seed, options=case.options)
-        state = env.unwrapped.state
+        car: Any = env.unwrapped
+        state = car.state
         out.append((state[V] - START_SPEED, state[SN], state[ALPHA]))
     return np.array(out)
 
@@ -140,6 +142,7 @@ def main(argv: list[str] | None = None) -> None:
                    help=f"which shipped driver (default {agents.DEFAULT_VARIANT})")
     p.add_argument("--folder", type=Path, help="a driver folder to check instead of the shipped one (one cell)")
     p.add_argument("--out", type=Path, default=RESULTS, help="where envelope_draw.{md,json} go (default results/)")
+    p.add_argument("--report-only", action="store_true", help="rewrite envelope_draw.md from envelope_draw.json")
     args = p.parse_args(argv)
     try:
         cells = parse_cells(args.cells)
@@ -151,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--folder checks one driver: give one cell in --cells, got {len(cells)}")
     path = args.out / JSON
     kept = {(r["tyre"], r["layout"]): r for r in json.loads(path.read_text())} if path.exists() else {}
+    if args.report_only:
+        cells = []
     for tyre, layout in cells:
         if args.folder is not None:
             folder, name = args.folder, str(args.folder)

@@ -55,6 +55,9 @@ def test_the_command_counts_the_runs_and_keeps_the_other_cells(tmp_path, monkeyp
     assert held["ci95"] == pytest.approx([0.0, 1 - 0.025 ** (1 / cases)])
     text = (tmp_path / "envelope_draw.md").read_text()
     assert "| 1-fwd | sac-es | 0/3 |" in text and "| 4-awd |" in text
+    (tmp_path / "envelope_draw.md").unlink()
+    main(["--report-only", "--out", str(tmp_path)])  # the same table again, from the json alone
+    assert (tmp_path / "envelope_draw.md").read_text() == text
     failed = len(held["failures"]) + len(default["failures"])
     assert f"| failed | {failed} |" in text and f"| finished | {2 * cases - failed} |" in text
     with pytest.raises(SystemExit):
