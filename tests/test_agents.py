@@ -201,7 +201,6 @@ def test_shipped_default_driver_was_made_with_the_default_candidates(tyre, layou
 #: test fails when such a driver does worse, and when it finishes every run (then the entry goes).
 SHORT_OF_ROBUSTNESS = {
     (3, "awd"): (1, "49/50: off road at 3.0 s on the corner model mass +10 %, inertia -10 %, D +5 % (seed 505)"),
-    (3, "rwd"): (1, "49/50: off road at 3.4 s on the corner model mass +10 %, inertia -10 %, D +5 % (seed 505)"),
     (4, "awd"): (1, "49/50: off road at 2.4 s from a doubled-box start on a mixed model (robustness-set seed 411)"),
 }
 
