@@ -34,7 +34,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from eval.leaderboard import RESULTS, parse_cells, robustness_runs  # noqa: E402
+from eval.leaderboard import RESULTS, cells_argument, robustness_runs  # noqa: E402
 from uturn_env.dynamics import ALPHA, SN, V  # noqa: E402
 from uturn_env.env import START_SPEED  # noqa: E402
 from uturn_env.files import write_atomic  # noqa: E402
@@ -144,10 +144,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=RESULTS, help="where envelope_draw.{md,json} go (default results/)")
     p.add_argument("--report-only", action="store_true", help="rewrite envelope_draw.md from envelope_draw.json")
     args = p.parse_args(argv)
-    try:
-        cells = parse_cells(args.cells)
-    except ValueError as err:
-        p.error(str(err))
+    cells = cells_argument(p, args.cells)
     if args.cases < 1:
         p.error(f"--cases must be an integer >= 1, got {args.cases}")
     if args.folder is not None and len(cells) != 1:

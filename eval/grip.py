@@ -35,7 +35,7 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from agents.config import write_atomic  # noqa: E402
-from eval.leaderboard import RESULTS, parse_cells  # noqa: E402
+from eval.leaderboard import RESULTS, cells_argument  # noqa: E402
 from uturn_env import ocp  # noqa: E402
 from uturn_env.params import TYRES  # noqa: E402
 
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--scales must be comma-separated numbers > 0, got {args.scales!r}")
     if not all(math.isfinite(s) and s > 0 for s in scales):
         p.error(f"--scales must be numbers > 0, got {args.scales!r}")
-    rows = grip_rows(parse_cells(args.cells), scales)
+    rows = grip_rows(cells_argument(p, args.cells), scales)
     if not args.no_drivers:
         for row in rows:
             row["driver"] = driver_row(row["tyre"], row["layout"], row)

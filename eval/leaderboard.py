@@ -97,6 +97,14 @@ class CellResult:
 
 
 # ------------------------------------------------------------------------------------------------------- evaluation
+def cells_argument(parser: argparse.ArgumentParser, text: str | None) -> list[tuple[int, str]]:
+    """:func:`parse_cells` of a command's ``--cells``; a bad value ends the command with the parser's usage error."""
+    try:
+        return parse_cells(text)
+    except ValueError as err:
+        parser.error(str(err))
+
+
 def parse_cells(text: str | None) -> list[tuple[int, str]]:
     """``"4-awd,1-fwd"`` (also ``4awd``, ``tyre4_awd``, ``all``) -> [(4, "awd"), (1, "fwd")], in CELLS order."""
     if text is None or text.strip().lower() in ("", "all"):

@@ -34,7 +34,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from eval.leaderboard import RESULTS, parse_cells  # noqa: E402
+from eval.leaderboard import RESULTS, cells_argument  # noqa: E402
 from uturn_env.files import write_atomic  # noqa: E402
 from uturn_env.paper import CELLS  # noqa: E402
 
@@ -178,10 +178,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", default=str(RESULTS), help="results folder (default results/)")
     p.add_argument("--report-only", action="store_true", help="rewrite time_loss.md from time_loss.json, no runs")
     args = p.parse_args(argv)
-    try:
-        cells = parse_cells(args.cells)
-    except ValueError as err:
-        p.error(str(err))
+    cells = cells_argument(p, args.cells)
     out = Path(args.out)
     if args.report_only:
         saved = json.loads((out / "time_loss.json").read_text())

@@ -35,7 +35,7 @@ import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from eval.leaderboard import RANDOM_STARTS, parse_cells, robustness_runs  # noqa: E402
+from eval.leaderboard import RANDOM_STARTS, cells_argument, robustness_runs  # noqa: E402
 from eval.solve_ocp import write_atomic  # noqa: E402
 from uturn_env import RANDOM_START, UTurnEnv  # noqa: E402
 from uturn_env.evaluation import rollout  # noqa: E402
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--make-references", action="store_true",
                         help="solve the headroom references of TUNED_HEADROOM's cells and store them")
     args = parser.parse_args(argv)
-    cells = parse_cells(args.cells)
+    cells = cells_argument(parser, args.cells)
     if args.tune:
         print(tune(cells))
         return

@@ -71,3 +71,12 @@ def test_start_conditions_are_the_resets_of_the_doubled_box():
     half = np.array([2.0, 1.0, 0.1])  # twice RANDOM_START: speed +-2 m/s, offset +-1 m, heading +-0.1 rad
     assert np.all(np.abs(starts) <= half) and np.all(starts.max(axis=0) > 0.8 * half)
     assert np.all(starts.min(axis=0) < -0.8 * half)
+
+
+@pytest.mark.parametrize("module", ["eval.envelope_draw", "eval.grip", "eval.time_loss", "eval.tracker"])
+def test_a_bad_cell_is_a_usage_error_naming_it(module, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as exit_info:
+        importlib.import_module(module).main(["--cells", "9-xyz"])
+    assert exit_info.value.code == 2 and "'9-xyz'" in capsys.readouterr().err
