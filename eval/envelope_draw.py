@@ -16,8 +16,8 @@ model errors and start conditions of the failed and of the finished runs, pooled
 of the driver's weights (``eval.training_report`` shows a row measured on other weights than the shipped ones as
 stale).
 
-Writes ``<out>/envelope_draw.json`` (one row per cell; a run on some ``--cells`` replaces those rows and keeps the
-others) and ``<out>/envelope_draw.md``, atomically.
+Writes ``<out>/envelope_draw.json`` (one row per cell and driver; a run on some ``--cells`` replaces those rows
+of its driver and keeps the others) and ``<out>/envelope_draw.md``, atomically.
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.folder is not None and len(cells) != 1:
         p.error(f"--folder checks one driver: give one cell in --cells, got {len(cells)}")
     path = args.out / JSON
-    kept = {(r["tyre"], r["layout"]): r for r in json.loads(path.read_text())} if path.exists() else {}
+    kept = {(r["tyre"], r["layout"], r["driver"]): r for r in json.loads(path.read_text())} if path.exists() else {}
     if args.report_only:
         cells = []
     for tyre, layout in cells:
@@ -159,9 +159,9 @@ def main(argv: list[str] | None = None) -> None:
         else:
             folder, name = agents.model_folder(tyre, layout, args.variant), args.variant
         row = draw_row(tyre, layout, agents.SACDriver(folder), args.cases, name, folder)
-        kept[tyre, layout] = row
+        kept[tyre, layout, name] = row
         print(f"tyre {tyre} {layout}: {name} finished {row['finished']}/{row['cases']}", flush=True)
-    rows = [kept[cell] for cell in CELLS if cell in kept]
+    rows = sorted(kept.values(), key=lambda r: (CELLS.index((r["tyre"], r["layout"])), r["driver"]))
     write_atomic(path, json.dumps(rows, indent=2))
     write_atomic(args.out / MARKDOWN, to_markdown(rows))
     print(f"wrote {args.out / MARKDOWN}")

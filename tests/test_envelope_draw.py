@@ -60,6 +60,10 @@ def test_the_command_counts_the_runs_and_keeps_the_other_cells(tmp_path, monkeyp
     assert (tmp_path / "envelope_draw.md").read_text() == text
     failed = len(held["failures"]) + len(default["failures"])
     assert f"| failed | {failed} |" in text and f"| finished | {2 * cases - failed} |" in text
+    main(["--cells", "1-fwd", "--cases", "1", "--variant", "sac", "--out", str(tmp_path)])  # another driver's row
+    rows = json.loads((tmp_path / "envelope_draw.json").read_text())
+    assert [(r["tyre"], r["layout"], r["driver"]) for r in rows] == [
+        (1, "fwd", "sac"), (1, "fwd", "sac-es"), (4, "awd", str(shipped))]  # its own row, the others kept
     with pytest.raises(SystemExit):
         main(["--cells", "4-awd,1-fwd", "--folder", str(shipped), "--out", str(tmp_path)])
 
