@@ -190,7 +190,10 @@ class ESConfig:
     candidate's cost (:func:`candidate_costs`): 1 is the plain mean over the starts; the default 0.1 makes the time
     on the nominal car the objective and the envelope starts a constraint (a run that leaves the road costs 20-30 s,
     so a crash still outweighs any time difference, while the perturbed times count for little; README findings:
-    nearer the optimum; with ``eval_corners`` as robust as the plain mean)."""
+    nearer the optimum; with ``eval_corners`` as robust as the plain mean). With ``confirm_cases`` > 0 (robust runs)
+    an evaluation that would become the kept actor must also finish ``confirm_cases`` further validation cases of
+    the same kind (the next seeds after the ``eval_starts`` ones), run only then: a larger validation sample where
+    it decides, for the price of a few extra evaluations per run (:func:`confirmation_cases`)."""
 
     iterations: int = 2500
     population: int = 48
@@ -211,6 +214,7 @@ class ESConfig:
     plain_population: int = 0
     plain_starts: int = 0
     perturbed_weight: float = 0.1
+    confirm_cases: int = 0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -224,13 +228,16 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts"):
+        for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts", "confirm_cases"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
         value = self.perturbed_weight
         if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
             raise ValueError(f"perturbed_weight must be a number >= 0, got {value!r}")
+        if self.eval_starts + self.confirm_cases > CONFIRM_SEED_ROOM:
+            raise ValueError(f"eval_starts + confirm_cases must be <= {CONFIRM_SEED_ROOM} (validation seeds 1000 + k "
+                             f"stay below the corners' 2000 + k), got {self.eval_starts} + {self.confirm_cases}")
         if self.plain_population % 2:
             raise ValueError(f"plain_population must be even (antithetic pairs), got {self.plain_population}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
@@ -253,7 +260,12 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
     return [envelope.sample_model(np.random.default_rng([seed, 23, j])) for j in range(count)]
 
 
+#: Options added to ESConfig after runs began to save their settings: the value that reproduces a run saved before
+#: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
+LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0}
+
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
+CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
 
 
 def ramp_stage(config: ESConfig, iteration: int) -> float:
@@ -289,6 +301,12 @@ def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelop
         cases += [Case("validation-corner", model, 2000 + k, None, corners.obs_noise)
                   for k, model in enumerate(corners.corners())]
     return cases
+
+
+def confirmation_cases(config: ESConfig) -> list[Case]:
+    """The further validation cases that confirm a new kept actor (``ESConfig.confirm_cases``): those of
+    :func:`validation_cases` after the first ``eval_starts``."""
+    return validation_cases(config.eval_starts + config.confirm_cases)[config.eval_starts:]
 
 
 def is_plain(config: ESConfig, iteration: int) -> bool:
@@ -395,7 +413,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         if not state_file.exists():
             raise FileNotFoundError(f"--resume: no {CHECKPOINT} in {out}; start without --resume")
         saved = json.loads((out / "finetune.json").read_text())
-        settings = {**saved, "iterations": es.iterations}
+        settings = {**LATER_OPTIONS, **saved, "iterations": es.iterations}
         known = {f.name for f in fields(ESConfig)}
         es = ESConfig(**{k: v for k, v in settings.items() if k in known})
     elif out.exists() and any(out.iterdir()):
@@ -426,6 +444,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     env_kwargs = config_sac.env_kwargs()
     pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
     cases = validation_cases(es.eval_starts, corners=envelope if es.eval_corners else None) if es.robust else None
+    confirm = confirmation_cases(es) if es.robust and es.confirm_cases else []
     vecs: dict[tuple[int, int, float], UTurnVectorEnv] = {}
 
     def vec_for(model: int, cars: int, stage: float = 1.0) -> UTurnVectorEnv:
@@ -484,8 +503,12 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
                           es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1),
                           cpu_s=round(cpu_before + cpu_time() - c0, 1))
             tag = ""
-            if score(result) > best_score:
-                best_score, best_result, tag = score(result), result, "*best*"
+            if score(result) > best_score and confirm:
+                check = evaluate(PolicyDriver(driver.policy), config_sac, 0, cases=confirm)  # nominal + confirm
+                result["confirm_finished"] = round(check["finish_rate"] * (len(confirm) + 1)) - 1
+                tag = f"confirm {result['confirm_finished']}/{len(confirm)}  "
+            if score(result) > best_score and result.get("confirm_finished", len(confirm)) == len(confirm):
+                best_score, best_result, tag = score(result), result, tag + "*best*"
                 write_driver(out / "best", vector.state_dict(theta), config_sac, result)
             _history(out, result)
             log(_line(result, tag))

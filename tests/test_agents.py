@@ -235,13 +235,14 @@ MADE_BEFORE_THE_SETTINGS_RECORD = "made before meta.json recorded the run's sett
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
 def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
-    from agents.finetune import ESConfig
+    from agents.finetune import LATER_OPTIONS, ESConfig
 
     meta = _meta(tyre, layout)
     if "settings" not in meta:
         pytest.xfail(MADE_BEFORE_THE_SETTINGS_RECORD)
     seed = meta.get("kept_seed", meta["seed"])
-    assert meta["settings"]["es"] == json.loads(json.dumps(asdict(ESConfig(seed=seed))))
+    recorded = {**LATER_OPTIONS, **meta["settings"]["es"]}  # an option added since the record: its earlier value
+    assert recorded == json.loads(json.dumps(asdict(ESConfig(seed=seed))))
     assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))
 
 
@@ -287,8 +288,14 @@ def test_finetune_writes_a_loadable_driver_and_resumes(tmp_path):
     assert first["finish_rate"] == 1.0 and (out / "best" / "policy.pt").exists()
     rows = (out / "es.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
+    # a run saved before the later options existed resumes with their earlier values, not today's defaults
+    saved = json.loads((out / "finetune.json").read_text())
+    (out / "finetune.json").write_text(json.dumps({k: v for k, v in saved.items()
+                                                   if k not in ("perturbed_weight", "confirm_cases")}))
     finetune(4, "fwd", out, config=ESConfig(**{**small, "iterations": 3}), resume=True, log=lambda _: None)
     assert (out / "es.csv").read_text().splitlines()[-1].split(",")[0] == "3"
+    resumed = json.loads((out / "finetune.json").read_text())
+    assert (resumed["perturbed_weight"], resumed["confirm_cases"]) == (1.0, 0) != (ESConfig().perturbed_weight, 0)
     with pytest.raises(FileExistsError, match="already holds a run"):
         finetune(4, "fwd", out, config=ESConfig(**small))
     with pytest.raises(ValueError, match="population must be even"):
@@ -353,6 +360,36 @@ def test_a_fine_tuning_scores_its_candidates_with_its_perturbed_weight(tmp_path,
         iterations=1, population=2, starts=2, plain_iterations=0, eval_every=1, eval_starts=1, model_pool=1,
         perturbed_weight=0.25), log=lambda _: None)
     assert seen == [((2, 2), [False, True], 0.25)]  # one robust iteration: the nominal start and a pool model
+
+
+def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypatch):
+    import agents.finetune as ft
+    from agents.finetune import ESConfig, confirmation_cases, validation_cases
+
+    config = ESConfig(eval_starts=3, confirm_cases=4)
+    assert [c.seed for c in confirmation_cases(config)] == [1003, 1004, 1005, 1006]  # after the validation ones
+    assert confirmation_cases(config) == validation_cases(7)[3:]  # of the same kind
+    with pytest.raises(ValueError, match="eval_starts \\+ confirm_cases must be <= 1000"):
+        ESConfig(eval_starts=20, confirm_cases=990).check()
+    calls = []
+
+    def fake(driver, config_sac, starts, cases=None):  # every evaluation faster than the last; confirmations fail
+        calls.append(None if cases is None else [c.seed for c in cases])
+        confirming = cases is not None and cases[0].group == "validation" and cases[0].seed == 1001
+        return {"time": 10.0 - len(calls), "gap_percent": 1.0, "finish_rate": 0.5 if confirming else 1.0,
+                "exit_speed_kmh": 50.0, "max_drift_deg": 1.0, "termination": "finished"}
+
+    monkeypatch.setattr("agents.training.evaluate", fake)
+    tiny = dict(iterations=2, population=2, starts=2, plain_iterations=0, eval_every=1, eval_starts=1, model_pool=1,
+                eval_corners=False)
+    best = ft.finetune(4, "fwd", tmp_path / "confirmed", config=ft.ESConfig(**tiny, confirm_cases=2),
+                       log=lambda _: None)
+    # start, then per iteration the evaluation and, as it is faster, its confirmation on seeds 1001-1002
+    assert calls == [[1000], [1000], [1001, 1002], [1000], [1001, 1002]]
+    assert best["iteration"] == 0  # neither later actor finished its confirmation: the start stays kept
+    calls.clear()
+    best = ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(**tiny), log=lambda _: None)
+    assert calls == [[1000], [1000], [1000]] and best["iteration"] == 2  # without confirmation: the fastest
 
 
 def test_es_gradient_and_adam_descend_a_quadratic():
