@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,6 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
-from scipy import stats  # noqa: E402
 
 from eval.leaderboard import RESULTS, cells_argument, robustness_runs  # noqa: E402
 from uturn_env.dynamics import ALPHA, SN, V  # noqa: E402
@@ -50,9 +50,23 @@ def finish_interval(finished: int, cases: int, level: float = 0.95) -> tuple[flo
     if not (isinstance(cases, int) and cases >= 1 and isinstance(finished, int) and 0 <= finished <= cases):
         raise ValueError(f"need 0 <= finished <= cases, cases >= 1 (integers), got {finished!r} of {cases!r}")
     tail = (1.0 - level) / 2.0
-    low = 0.0 if finished == 0 else float(stats.beta.ppf(tail, finished, cases - finished + 1))
-    high = 1.0 if finished == cases else float(stats.beta.ppf(1.0 - tail, finished + 1, cases - finished))
+    low = 0.0 if finished == 0 else _solve(lambda p: _at_least(finished, cases, p) - tail)
+    high = 1.0 if finished == cases else _solve(lambda p: _at_least(finished + 1, cases, p) - (1.0 - tail))
     return low, high
+
+
+def _at_least(k: int, n: int, p: float) -> float:
+    """P(X >= k) for X ~ Binomial(n, p), summed exactly."""
+    return sum(math.comb(n, j) * p**j * (1.0 - p) ** (n - j) for j in range(k, n + 1))
+
+
+def _solve(f: Any) -> float:
+    """The root in (0, 1) of ``f``, increasing in p, by bisection to double precision."""
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 def weights_digest(folder: Path) -> str:
