@@ -192,8 +192,9 @@ class ESConfig:
     so a crash still outweighs any time difference, while the perturbed times count for little; README findings:
     nearer the optimum; with ``eval_corners`` about as robust as the plain mean, more or less so by cell). With
     ``confirm_cases`` > 0 (robust runs) an evaluation that would become the kept actor must also finish
-    ``confirm_cases`` further validation cases of the same kind (the next seeds after the ``eval_starts`` ones), run only then: a larger validation sample where
-    it decides, for the price of a few extra evaluations per run (:func:`confirmation_cases`)."""
+    ``confirm_cases`` further validation cases of the same kind (the next seeds after the ``eval_starts`` ones),
+    run only then: a larger validation sample where it decides, for the price of a few extra evaluations per run
+    (:func:`confirmation_cases`)."""
 
     iterations: int = 2500
     population: int = 48
