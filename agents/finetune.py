@@ -14,7 +14,9 @@ the manoeuvre time of a finished run, ``UNFINISHED_COST - 10 s * distance covere
 finish) of a run that did not finish. Centered-rank fitness shaping, Adam. Every ``eval_every`` iterations the mean
 weights are evaluated like the SAC training does (nominal start + seeded randomised starts, the float32 torch
 actor); the kept policy (``best/``) is the best of those under the same rule (finish every start first, then the
-nominal time).
+nominal time). An evaluation whose nominal time shows it cannot beat the kept actor even by finishing every other
+run skips them (``evaluate(..., beat=...)``; its ``finish_rate`` in ``es.csv`` is NaN, ``finish -`` in the log):
+the same actor is kept, for less CPU time.
 
 Still pure RL: the only signal is the environment's outcome of each run (time / crash); no OCP data. The whole
 population runs as one batched env (``uturn_env.UTurnVectorEnv``): one car per (candidate, start).
@@ -455,9 +457,9 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             vecs[model, cars, stage] = UTurnVectorEnv(cars, **kwargs)
         return vecs[model, cars, stage]
 
-    def evaluate_theta(vector_theta: np.ndarray) -> dict[str, Any]:
+    def evaluate_theta(vector_theta: np.ndarray, beat: float | None = None) -> dict[str, Any]:
         actor_module.load_state_dict(vector.state_dict(vector_theta))
-        return evaluate(PolicyDriver(driver.policy), config_sac, es.eval_starts, cases=cases)
+        return evaluate(PolicyDriver(driver.policy), config_sac, es.eval_starts, cases=cases, beat=beat)
 
     t0, c0 = time.perf_counter(), cpu_time()
 
@@ -499,7 +501,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         theta = theta + adam.step(es_gradient(eps, mean_cost, es.sigma))
         result = None
         if (iteration + 1) % es.eval_every == 0 or iteration + 1 == es.iterations:
-            result = evaluate_theta(theta)
+            result = evaluate_theta(theta, beat=best_score)
             result.update(iteration=iteration + 1, es_cost=float(mean_cost.mean()),
                           es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1),
                           cpu_s=round(cpu_before + cpu_time() - c0, 1))
@@ -542,9 +544,8 @@ def _history(out: Path, result: dict[str, Any]) -> None:
 
 
 def _line(result: dict[str, Any], tag: str) -> str:
-    from .training import format_result
+    from .training import format_finish, format_result
 
     cost = result.get("es_cost", math.nan)
     population = f"population cost {cost:.3f} s  " if math.isfinite(cost) else ""
-    return (f"[es {result['iteration']:5d}] {format_result(result)}  finish {100 * result['finish_rate']:.0f} %  "
-            f"{population}{tag}")
+    return f"[es {result['iteration']:5d}] {format_result(result)}  {format_finish(result)}  {population}{tag}"

@@ -443,13 +443,13 @@ class _EsBar:
         self.bar.set_postfix_str("no evaluation yet")
 
     def __call__(self, iteration: int, total: int, result: dict[str, Any] | None) -> None:
-        from .training import format_result
+        from .training import format_finish, format_result
 
         if self.bar.n == 0 and iteration > 1:
             self.bar.n = iteration - 1
         self.bar.update(iteration - self.bar.n)
         if result is not None:
-            self.bar.set_postfix_str(f"{format_result(result)} finish {100 * result['finish_rate']:.0f} %")
+            self.bar.set_postfix_str(f"{format_result(result)} {format_finish(result)}")
 
     def write(self, text: str) -> None:
         self.bar.write(text)

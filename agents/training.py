@@ -50,11 +50,20 @@ class PolicyDriver:
         return np.asarray(action, dtype=np.float32)
 
 
-def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case] | None = None) -> dict[str, Any]:
+def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case] | None = None,
+             beat: float | None = None) -> dict[str, Any]:
     """Nominal start plus ``starts`` seeded randomised starts (or, if given, the robustness ``cases``: models,
-    starts and sensor noise); time and gap are those of the nominal run, the finish rate over all runs."""
+    starts and sensor noise); time and gap are those of the nominal run, the finish rate over all runs.
+
+    ``beat``: the :func:`score` of the kept actor. When even finishing every other run would not score above it,
+    they are not driven (they cannot change which actor is kept): the result then has ``finish_rate`` NaN."""
     env = UTurnEnv(**config.env_kwargs())
     nominal = rollout(env, driver, seed=0)
+    others = starts if cases is None else len(cases)
+    time_ = nominal.time if nominal.finished else math.nan
+    at_most = {"time": time_, "finish_rate": float(np.mean([nominal.finished] + [True] * others))}
+    if beat is not None and score(at_most) <= beat:
+        cases, starts = [], 0
     if cases is None:
         randomised = [rollout(env, driver, seed=1000 + i, options=RANDOM_START) for i in range(starts)]
     else:
@@ -62,9 +71,9 @@ def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case
                               options=case.options) for case in cases]
     finished = [nominal.finished] + [e.finished for e in randomised]
     best = optimum_time(config.tyre, config.layout)
-    time_ = nominal.time if nominal.finished else math.nan
+    rate = float(np.mean(finished)) if len(finished) == others + 1 else math.nan
     return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
-            "finish_rate": float(np.mean(finished)), "exit_speed_kmh": nominal.exit_speed * 3.6,
+            "finish_rate": rate, "exit_speed_kmh": nominal.exit_speed * 3.6,
             "max_drift_deg": math.degrees(nominal.max_drift), "termination": nominal.termination}
 
 
@@ -75,6 +84,12 @@ def format_result(result: dict[str, Any]) -> str:
         return f"DNF ({result.get('termination', 'unknown')})"
     gap = result.get("gap_percent", math.nan)
     return f"{time_:.3f} s ({gap:+.2f} %)" if math.isfinite(gap) else f"{time_:.3f} s"
+
+
+def format_finish(result: dict[str, Any]) -> str:
+    """``finish 97 %``, or ``finish -`` where the other runs were not driven (``evaluate(..., beat=...)``)."""
+    rate = result.get("finish_rate", math.nan)
+    return f"finish {100 * rate:.0f} %" if math.isfinite(rate) else "finish -"
 
 
 def score(result: dict[str, Any]) -> float:
@@ -140,7 +155,7 @@ class EvalCheckpointCallback(BaseCallback):
         if improved:
             self.best_score = score(result)
             save_policy(self.model, self.run_dir / "best", self.config, result)
-        line = (f"{format_result(result)}  finish {100 * result['finish_rate']:.0f} %"
+        line = (f"{format_result(result)}  {format_finish(result)}"
                 f"{'  *best*' if improved else ''}")
         if self._bar is not None:
             self._bar.set_postfix_str(line)

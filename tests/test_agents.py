@@ -1,6 +1,7 @@
 """train.py and agents/: a smoke run, resume, bad input, and the shipped drivers."""
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import asdict
@@ -373,7 +374,7 @@ def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypat
         ESConfig(eval_starts=20, confirm_cases=990).check()
     calls = []
 
-    def fake(driver, config_sac, starts, cases=None):  # every evaluation faster than the last; confirmations fail
+    def fake(driver, config_sac, starts, cases=None, beat=None):  # each faster than the last; confirmations fail
         calls.append(None if cases is None else [c.seed for c in cases])
         confirming = cases is not None and cases[0].group == "validation" and cases[0].seed == 1001
         return {"time": 10.0 - len(calls), "gap_percent": 1.0, "finish_rate": 0.5 if confirming else 1.0,
@@ -390,6 +391,52 @@ def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypat
     calls.clear()
     best = ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(**tiny), log=lambda _: None)
     assert calls == [[1000], [1000], [1000]] and best["iteration"] == 2  # without confirmation: the fastest
+
+
+def test_an_evaluation_that_cannot_beat_the_kept_actor_skips_the_other_runs(monkeypatch):
+    import agents.training as training
+    from agents import SACDriver, model_folder
+    from agents.finetune import validation_cases
+    from agents.training import PolicyDriver, evaluate, score
+
+    driver = SACDriver(model_folder(4, "fwd"))
+    cases = validation_cases(2)
+    full = evaluate(PolicyDriver(driver.policy), driver.config, 0, cases=cases)
+    assert full["finish_rate"] == 1.0
+    driven = []
+    real = training.rollout
+    monkeypatch.setattr(training, "rollout", lambda *a, **k: driven.append(k.get("seed")) or real(*a, **k))
+    # finishing everything scores 100 - time: a kept actor that scores as much cannot be beaten by this actor
+    skipped = evaluate(PolicyDriver(driver.policy), driver.config, 0, cases=cases, beat=100.0 - full["time"])
+    assert driven == [0] and math.isnan(skipped["finish_rate"]) and skipped["time"] == full["time"]
+    assert not score(skipped) > -1e9  # a skipped evaluation is never kept
+    driven.clear()
+    run = evaluate(PolicyDriver(driver.policy), driver.config, 0, cases=cases, beat=100.0 - full["time"] - 1e-6)
+    assert driven == [0, 1000, 1001] and run == full  # it could win: every run is driven, the result is the same
+    driven.clear()  # without cases the randomised starts are the other runs
+    evaluate(PolicyDriver(driver.policy), driver.config, 3, beat=100.0 - full["time"])
+    assert driven == [0]
+
+
+def test_skipping_the_validation_keeps_the_same_actor(tmp_path, monkeypatch):
+    import agents.training as training
+    from agents.finetune import ESConfig, finetune
+
+    small = dict(iterations=6, population=4, starts=2, eval_every=1, eval_starts=2, plain_iterations=3, model_pool=2,
+                 eval_corners=False, sigma=0.05)
+    lazy = finetune(4, "fwd", tmp_path / "lazy", config=ESConfig(**small), log=lambda _: None)
+    real = training.evaluate
+    monkeypatch.setattr(training, "evaluate", lambda *a, beat=None, **k: real(*a, **k))  # validate every time
+    full = finetune(4, "fwd", tmp_path / "full", config=ESConfig(**small), log=lambda _: None)
+    keys = ("iteration", "time", "finish_rate")
+    assert [lazy[k] for k in keys] == [full[k] for k in keys]
+    weights = [(tmp_path / n / "best" / "policy.pt").read_bytes() for n in ("lazy", "full")]
+    assert weights[0] == weights[1]
+    read = {n: [r.split(",") for r in (tmp_path / n / "es.csv").read_text().splitlines()[1:]] for n in ("lazy", "full")}
+    skipped = [a[0] for a in read["lazy"] if a[3] == "nan"]
+    assert skipped  # some evaluations could not win (slower than the kept one) and skipped their validation
+    for a, b in zip(read["lazy"], read["full"]):
+        assert a[1] == b[1] and (a[3] == "nan" or a[3] == b[3])  # same nominal times; rates where driven
 
 
 def test_es_gradient_and_adam_descend_a_quadratic():
