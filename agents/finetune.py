@@ -14,9 +14,10 @@ the manoeuvre time of a finished run, ``UNFINISHED_COST - 10 s * distance covere
 finish) of a run that did not finish. Centered-rank fitness shaping, Adam. Every ``eval_every`` iterations the mean
 weights are evaluated like the SAC training does (nominal start + seeded randomised starts, the float32 torch
 actor); the kept policy (``best/``) is the best of those under the same rule (finish every start first, then the
-nominal time). An evaluation whose nominal time shows it cannot beat the kept actor even by finishing every other
-run skips them (``evaluate(..., beat=...)``; its ``finish_rate`` in ``es.csv`` is NaN, ``finish -`` in the log):
-the same actor is kept, for less CPU time.
+nominal time). An evaluation stops as soon as it cannot beat the kept actor even by finishing every run still to
+go (``evaluate(..., beat=...)``: at once when its nominal time is too slow, else at the first validation run it
+does not finish; its ``finish_rate`` in ``es.csv`` is then NaN, ``finish -`` in the log): the same actor is kept,
+for less CPU time.
 
 Still pure RL: the only signal is the environment's outcome of each run (time / crash); no OCP data. The whole
 population runs as one batched env (``uturn_env.UTurnVectorEnv``): one car per (candidate, start).

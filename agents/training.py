@@ -55,23 +55,24 @@ def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case
     """Nominal start plus ``starts`` seeded randomised starts (or, if given, the robustness ``cases``: models,
     starts and sensor noise); time and gap are those of the nominal run, the finish rate over all runs.
 
-    ``beat``: the :func:`score` of the kept actor. When even finishing every other run would not score above it,
-    they are not driven (they cannot change which actor is kept): the result then has ``finish_rate`` NaN."""
+    ``beat``: the :func:`score` of the kept actor. The runs stop as soon as even finishing every run still to go
+    would not score above it (the actor cannot be kept: at once for a nominal time too slow, else at the first run
+    that does not finish once the kept actor finishes everything); the result then has ``finish_rate`` NaN."""
     env = UTurnEnv(**config.env_kwargs())
     nominal = rollout(env, driver, seed=0)
-    others = starts if cases is None else len(cases)
     time_ = nominal.time if nominal.finished else math.nan
-    at_most = {"time": time_, "finish_rate": float(np.mean([nominal.finished] + [True] * others))}
-    if beat is not None and score(at_most) <= beat:
-        cases, starts = [], 0
-    if cases is None:
-        randomised = [rollout(env, driver, seed=1000 + i, options=RANDOM_START) for i in range(starts)]
-    else:
-        randomised = [rollout(case.env(config.tyre, config.layout, config.control_period), driver, seed=case.seed,
-                              options=case.options) for case in cases]
-    finished = [nominal.finished] + [e.finished for e in randomised]
+    runs: list[tuple[Case | None, int, dict[str, Any] | None]] = (
+        [(None, 1000 + i, RANDOM_START) for i in range(starts)] if cases is None
+        else [(case, case.seed, case.options) for case in cases])
+    finished = [nominal.finished]
+    for case, seed, options in runs:
+        at_most = {"time": time_, "finish_rate": float(np.mean(finished + [True] * (len(runs) + 1 - len(finished))))}
+        if beat is not None and score(at_most) <= beat:
+            break
+        run_env = env if case is None else case.env(config.tyre, config.layout, config.control_period)
+        finished.append(rollout(run_env, driver, seed=seed, options=options).finished)
     best = optimum_time(config.tyre, config.layout)
-    rate = float(np.mean(finished)) if len(finished) == others + 1 else math.nan
+    rate = float(np.mean(finished)) if len(finished) == len(runs) + 1 else math.nan
     return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
             "finish_rate": rate, "exit_speed_kmh": nominal.exit_speed * 3.6,
             "max_drift_deg": math.degrees(nominal.max_drift), "termination": nominal.termination}

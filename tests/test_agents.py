@@ -418,6 +418,31 @@ def test_an_evaluation_that_cannot_beat_the_kept_actor_skips_the_other_runs(monk
     assert driven == [0]
 
 
+def test_an_evaluation_stops_at_the_failure_that_rules_out_keeping_it(monkeypatch):
+    import types
+
+    import agents.training as training
+    from agents import SACDriver, model_folder
+    from agents.training import evaluate
+
+    outcome = {0: True, 1000: True, 1001: False, 1002: True, 1003: True}  # scripted runs: the second start fails
+    driven = []
+
+    def scripted(env, driver, seed=0, options=None):
+        driven.append(seed)
+        return types.SimpleNamespace(finished=outcome[seed], time=8.0, exit_speed=10.0, max_drift=0.1,
+                                     termination="finished" if outcome[seed] else "off_road")
+
+    monkeypatch.setattr(training, "rollout", scripted)
+    config = SACDriver(model_folder(4, "fwd")).config
+    assert evaluate(None, config, 4)["finish_rate"] == 0.8  # all five driven without a score to beat
+    driven.clear()  # kept: every run finished in 8.5 s (score 91.5); after the failure at most 4/5 * 100 - 8 = 72
+    result = evaluate(None, config, 4, beat=100.0 - 8.5)
+    assert driven == [0, 1000, 1001] and math.isnan(result["finish_rate"]) and result["time"] == 8.0
+    driven.clear()  # a kept actor that itself missed runs (score 3/5 * 100 - 9 = 51): 72 can still beat it
+    assert evaluate(None, config, 4, beat=60.0 - 9.0)["finish_rate"] == 0.8 and driven == [0, 1000, 1001, 1002, 1003]
+
+
 def test_skipping_the_validation_keeps_the_same_actor(tmp_path, monkeypatch):
     import agents.training as training
     from agents.finetune import ESConfig, finetune
