@@ -36,8 +36,9 @@ from typing import Any
 import numpy as np
 
 from uturn_env import RANDOM_START
+from uturn_env.backend import NUMPY
 from uturn_env.dynamics import SS
-from uturn_env.episode import FINISHED
+from uturn_env.episode import FINISHED, edge_distance
 from uturn_env.files import write_atomic
 from uturn_env.params import Perturbation
 from uturn_env.robustness import ENVELOPE, Case, Envelope
@@ -134,10 +135,13 @@ class BatchedActor:
 
 def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray, seeds: list[int],
                      options: dict[str, Any] | None = RANDOM_START, obs_noise: float = 0.0,
-                     noise_seed: int = 0, batched: BatchedActor | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     noise_seed: int = 0, batched: BatchedActor | None = None, edge_margin: float = 0.0,
+                     edge_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Drive every candidate of ``thetas`` (P, size) from the starts ``seeds`` (K; reset ``options``, RANDOM_START
     by default, None = Table 3), with Gaussian noise of std ``obs_noise`` on what the actor sees; one car per
-    (candidate, start) of ``vec`` (P * K cars). Returns the costs (P, K) and whether each run finished (P, K)."""
+    (candidate, start) of ``vec`` (P * K cars). Returns the costs (P, K) and whether each run finished (P, K).
+    A finished run whose axles came nearer than ``edge_margin`` [m] to a road edge before the finish also pays
+    ``edge_weight`` [s/m] times the shortfall (:func:`uturn_env.episode.edge_distance`)."""
     p, k = len(thetas), len(seeds)
     if vec.num_envs != p * k:
         raise ValueError(f"the batched env has {vec.num_envs} cars, need {p} candidates x {k} starts")
@@ -146,6 +150,7 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
     cost = np.zeros(p * k)
     finished = np.zeros(p * k, dtype=bool)
     active = np.ones(p * k, dtype=bool)
+    nearest = np.full(p * k, np.inf)  # [m] smallest edge distance of each run before its end
     if batched is None:
         batched = BatchedActor(actor.split(thetas))  # once per population, not per step
     while active.any():  # the env truncates every run at max_episode_steps
@@ -155,8 +160,11 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
         act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)
         obs, _, terminated, truncated, info = vec.step(act)
         ended = active & (terminated | truncated)
+        if edge_margin > 0.0:
+            edge = edge_distance(list(info["state"].T), vec.model, vec.road, NUMPY)
+            nearest = np.where(active & ~ended, np.minimum(nearest, edge), nearest)
         ok = ended & (info["termination"] == FINISHED)
-        cost[ok] = info["manoeuvre_time"][ok]
+        cost[ok] = info["manoeuvre_time"][ok] + edge_weight * np.maximum(edge_margin - nearest[ok], 0.0)
         failed = ended & ~ok
         covered = np.clip(info["state"][failed, SS] / vec.road.length, 0.0, 1.0)
         cost[failed] = UNFINISHED_COST - 10.0 * covered
@@ -197,7 +205,10 @@ class ESConfig:
     ``confirm_cases`` > 0 (robust runs) an evaluation that would become the kept actor must also finish
     ``confirm_cases`` further validation cases of the same kind (the next seeds after the ``eval_starts`` ones),
     run only then: a larger validation sample where it decides, for the price of a few extra evaluations per run
-    (:func:`confirmation_cases`)."""
+    (:func:`confirmation_cases`). With ``edge_margin`` > 0 [m] every finished training run (robust or plain
+    iterations, every start) whose axles came nearer than that to a road edge pays ``edge_weight`` [s/m] times the
+    shortfall on top of its time (:func:`population_costs`): a margin to the edge, which grip, mass and starts the
+    driver was not tuned for eat into (the kept-actor choice is unchanged: the env's own rules)."""
 
     iterations: int = 2500
     population: int = 48
@@ -219,6 +230,8 @@ class ESConfig:
     plain_starts: int = 0
     perturbed_weight: float = 0.1
     confirm_cases: int = 0
+    edge_margin: float = 0.0
+    edge_weight: float = 10.0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -236,9 +249,10 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-        value = self.perturbed_weight
-        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-            raise ValueError(f"perturbed_weight must be a number >= 0, got {value!r}")
+        for name in ("perturbed_weight", "edge_margin", "edge_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         if self.eval_starts + self.confirm_cases > CONFIRM_SEED_ROOM:
             raise ValueError(f"eval_starts + confirm_cases must be <= {CONFIRM_SEED_ROOM} (validation seeds 1000 + k "
                              f"stay below the corners' 2000 + k), got {self.eval_starts} + {self.confirm_cases}")
@@ -266,7 +280,7 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 
 #: Options added to ESConfig after runs began to save their settings: the value that reproduces a run saved before
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
-LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0}
+LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
@@ -495,7 +509,8 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             vec = vec_for(model, len(thetas) * len(index), stage)
             costs[:, index], finished[:, index] = population_costs(
                 vec, vector, thetas, [starts[k][1] for k in index], options=options,
-                obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched)
+                obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched, edge_margin=es.edge_margin,
+                edge_weight=es.edge_weight)
             env_steps += int(vec.steps.sum())
             episodes += vec.num_envs
         mean_cost = candidate_costs(costs, starts, es.perturbed_weight)

@@ -278,6 +278,21 @@ def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env
         single = rollout(env, driver, seed=seed, options=RANDOM_START)
         assert finished[0, k] and costs[0, k] == pytest.approx(single.time, rel=1e-3)
     assert not finished[1].any() and np.all((costs[1] >= 20.0) & (costs[1] <= 30.0))
+    # with a margin to the road edge: a finished run also pays weight x its shortfall, its nearest approach of an
+    # axle centre to an edge from the single run's own states (eqs. 34-35, 5 m half-widths) before the finish
+    margin, weight = 4.9, 10.0
+    costs, finished = population_costs(vec, vector, np.stack([theta, broken]), [11, 12], edge_margin=margin,
+                                       edge_weight=weight)
+    half = driver.config.env_kwargs().get("road") or UTurnEnv().road
+    a, b = UTurnEnv().model.vehicle.cg_to_front, UTurnEnv().model.vehicle.cg_to_rear
+    for k, seed in enumerate([11, 12]):
+        single = rollout(env, driver, seed=seed, options=RANDOM_START)
+        sn, alpha = single.states[1:-1, 12], single.states[1:-1, 13]
+        axles = np.concatenate([sn - b * np.sin(alpha), sn + a * np.sin(alpha)])
+        nearest = min(half.left_width - axles.max(), axles.min() + half.right_width)
+        assert 0.0 < nearest < margin
+        assert finished[0, k] and costs[0, k] == pytest.approx(single.time + weight * (margin - nearest), rel=1e-3)
+    assert not finished[1].any() and np.all((costs[1] >= 20.0) & (costs[1] <= 30.0))  # crashes cost as before
 
 
 def test_finetune_writes_a_loadable_driver_and_resumes(tmp_path):

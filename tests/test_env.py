@@ -116,6 +116,26 @@ def test_halving_the_step_changes_the_finish_time_by_less_than_0p1_percent():
     assert abs(times[2] - times[1]) / times[2] < 1e-3
 
 
+def test_edge_distance_is_the_off_road_rule():
+    from uturn_env.backend import NUMPY
+    from uturn_env.episode import OFF_ROAD, edge_distance, termination
+
+    env = UTurnEnv(4, "rwd")
+    a, b = env.model.vehicle.cg_to_front, env.model.vehicle.cg_to_rear
+    z = np.zeros((16, 4))
+    z[0], z[11] = 10.0, 20.0  # moving, on the first straight (no other termination)
+    z[12], z[13] = [3.0, 0.0, -4.5, 1.0], [0.0, math.pi / 2, 0.0, -math.pi / 2]
+    # closed forms on the 5 m half-widths: 5 - 3; across the road (axles at -b, +a); 0.5 m from the right edge;
+    # across the other way (rear axle at 1 + b)
+    expected = [2.0, 5.0 - max(a, b), 0.5, 5.0 - (1.0 + b)]
+    assert np.allclose(edge_distance(list(z), env.model, env.road, NUMPY), expected)
+    rng = np.random.default_rng(0)
+    z = np.zeros((16, 500))
+    z[0], z[11], z[12], z[13] = 10.0, 20.0, rng.uniform(-6, 6, 500), rng.uniform(-1.5, 1.5, 500)
+    edge = edge_distance(list(z), env.model, env.road, NUMPY)
+    assert ((edge < 0) == (termination(list(z), env.model, env.road, NUMPY) == OFF_ROAD)).all() and (edge < 0).any()
+
+
 def test_off_road_terminates_with_penalty():
     env = UTurnEnv(1, "awd")
     env.reset(seed=0)

@@ -131,6 +131,14 @@ def observe(z: Sequence[Any], model: Model, road: Road, ops: Any) -> list[Any]:
     return obs
 
 
+def edge_distance(z: Sequence[Any], model: Model, road: Road, ops: Any) -> Any:
+    """[m] distance of the nearer axle centre to the nearer road edge (eqs. 34-35): negative once the car is off
+    the road (the ``off_road`` rule of :func:`termination`)."""
+    rear_offset, front_offset = axle_offsets(z, model, ops)
+    return ops.fmin(road.left_width - ops.fmax(rear_offset, front_offset),
+                    ops.fmin(rear_offset, front_offset) + road.right_width)
+
+
 def termination(z: Sequence[Any], model: Model, road: Road, ops: Any) -> Any:
     """Termination code after a step: FINISHED beats the failures; RUNNING (0) while the episode goes on."""
     rear_offset, front_offset = axle_offsets(z, model, ops)

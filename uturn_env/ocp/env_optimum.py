@@ -91,13 +91,11 @@ class EnvOptimum:
     @property
     def edge_distance(self) -> float:
         """[m] the smallest distance of an axle centre to a road edge over the control-step ends before the
-        finish (the env's road-edge rule), 5 m half-width."""
-        from ..episode import axle_offsets
-        from ..params import make_model
+        finish (the env's road-edge rule, :func:`uturn_env.episode.edge_distance`, on the env's U-turn)."""
+        from ..episode import edge_distance
 
-        model = make_model(int(self.tyre), self.layout)
-        rear, front = axle_offsets(list(self.states[:-1].T), model, _numpy_ops())
-        return float(5.0 - np.max(np.abs(np.concatenate([rear, front]))))
+        env = UTurnEnv(int(self.tyre), self.layout)
+        return float(np.min(edge_distance(list(self.states[:-1].T), env.model, env.road, _numpy_ops())))
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write to ``path`` (.npz) atomically (a temporary file in the same folder, then a rename)."""
