@@ -312,12 +312,13 @@ def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelop
     *test* envelope (``uturn_env.robustness.ENVELOPE``, what the drivers are scored on) with seeds 1000 + k; the
     leaderboard's robustness set uses other seeds, the training draws from the wider training envelope. With
     ``corners`` (an envelope), also the 8 corners of its model box from the Table 3 start with its sensor noise
-    (seeds 2000 + k)."""
+    (seeds 2000 + k), first: the cases a fast driver fails most often, so that an evaluation that can no longer be
+    kept stops early (:func:`agents.training.evaluate` with ``beat``; the order changes no outcome)."""
     cases = [Case("validation", envelope.sample_model(np.random.default_rng([1000 + k, 29])), 1000 + k,
                   envelope.start_options(), envelope.obs_noise) for k in range(count)]
     if corners is not None:
-        cases += [Case("validation-corner", model, 2000 + k, None, corners.obs_noise)
-                  for k, model in enumerate(corners.corners())]
+        cases = [Case("validation-corner", model, 2000 + k, None, corners.obs_noise)
+                 for k, model in enumerate(corners.corners())] + cases
     return cases
 
 

@@ -533,8 +533,8 @@ def test_validation_can_add_the_training_boxs_corners():
 
     plain = validation_cases(20)
     with_corners = validation_cases(20, corners=TRAINING_ENVELOPE)
-    assert with_corners[:20] == plain and len(with_corners) == 28
-    corners = with_corners[20:]
+    assert with_corners[8:] == plain and len(with_corners) == 28  # the corners first (most often failed)
+    corners = with_corners[:8]
     # the 2^3 sign combinations of mass / inertia +-12 %, D +-6 %, from the Table 3 start with the box's sensor noise
     signs = {(round((c.model.mass_scale - 1) / 0.12), round((c.model.inertia_scale - 1) / 0.12),
               round((c.model.friction_scale - 1) / 0.06)) for c in corners}
