@@ -280,7 +280,7 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 
 #: Options added to ESConfig after runs began to save their settings: the value that reproduces a run saved before
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
-LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0}
+LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
