@@ -438,7 +438,7 @@ def test_an_evaluation_stops_at_the_failure_that_rules_out_keeping_it(monkeypatc
 
     import agents.training as training
     from agents import SACDriver, model_folder
-    from agents.training import evaluate
+    from agents.training import evaluate, format_finish
 
     outcome = {0: True, 1000: True, 1001: False, 1002: True, 1003: True}  # scripted runs: the second start fails
     driven = []
@@ -454,6 +454,7 @@ def test_an_evaluation_stops_at_the_failure_that_rules_out_keeping_it(monkeypatc
     driven.clear()  # kept: every run finished in 8.5 s (score 91.5); after the failure at most 4/5 * 100 - 8 = 72
     result = evaluate(None, config, 4, beat=100.0 - 8.5)
     assert driven == [0, 1000, 1001] and math.isnan(result["finish_rate"]) and result["time"] == 8.0
+    assert format_finish(result) == "finish -" and format_finish({"finish_rate": 0.8}) == "finish 80 %"  # the log
     driven.clear()  # a kept actor that itself missed runs (score 3/5 * 100 - 9 = 51): 72 can still beat it
     assert evaluate(None, config, 4, beat=60.0 - 9.0)["finish_rate"] == 0.8 and driven == [0, 1000, 1001, 1002, 1003]
 
