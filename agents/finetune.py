@@ -30,6 +30,7 @@ import json
 import math
 import time
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -136,12 +137,13 @@ class BatchedActor:
 def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray, seeds: list[int],
                      options: dict[str, Any] | None = RANDOM_START, obs_noise: float = 0.0,
                      noise_seed: int = 0, batched: BatchedActor | None = None, edge_margin: float = 0.0,
-                     edge_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                     edge_weight: float = 0.0, nearest_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Drive every candidate of ``thetas`` (P, size) from the starts ``seeds`` (K; reset ``options``, RANDOM_START
     by default, None = Table 3), with Gaussian noise of std ``obs_noise`` on what the actor sees; one car per
     (candidate, start) of ``vec`` (P * K cars). Returns the costs (P, K) and whether each run finished (P, K).
     A finished run whose axles came nearer than ``edge_margin`` [m] to a road edge before the finish also pays
-    ``edge_weight`` [s/m] times the shortfall (:func:`uturn_env.episode.edge_distance`)."""
+    ``edge_weight`` [s/m] times the shortfall (:func:`uturn_env.episode.edge_distance`). ``nearest_out`` (P, K), if
+    given, receives each run's smallest axle distance to a road edge before its end [m]."""
     p, k = len(thetas), len(seeds)
     if vec.num_envs != p * k:
         raise ValueError(f"the batched env has {vec.num_envs} cars, need {p} candidates x {k} starts")
@@ -160,7 +162,7 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
         act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)
         obs, _, terminated, truncated, info = vec.step(act)
         ended = active & (terminated | truncated)
-        if edge_margin > 0.0:
+        if edge_margin > 0.0 or nearest_out is not None:
             edge = edge_distance(list(info["state"].T), vec.model, vec.road, NUMPY)
             nearest = np.where(active & ~ended, np.minimum(nearest, edge), nearest)
         ok = ended & (info["termination"] == FINISHED)
@@ -170,6 +172,8 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
         cost[failed] = UNFINISHED_COST - 10.0 * covered
         finished |= ok
         active &= ~ended
+    if nearest_out is not None:
+        nearest_out[...] = nearest.reshape(p, k)
     return cost.reshape(p, k), finished.reshape(p, k)
 
 
@@ -208,7 +212,12 @@ class ESConfig:
     (:func:`confirmation_cases`). With ``edge_margin`` > 0 [m] every finished training run (robust or plain
     iterations, every start) whose axles came nearer than that to a road edge pays ``edge_weight`` [s/m] times the
     shortfall on top of its time (:func:`population_costs`): a margin to the edge, which grip, mass and starts the
-    driver was not tuned for eat into (the kept-actor choice is unchanged: the env's own rules)."""
+    driver was not tuned for eat into (the kept-actor choice is unchanged: the env's own rules). With
+    ``hard_cases`` > 0 (robust runs) the last ``hard_cases`` envelope starts of every robust iteration are instead
+    drawn from a list of the ``hard_list`` cases (pool model, envelope start) that the current weights came nearest
+    to failing, mined every ``eval_every`` iterations from that list and ``mine_starts`` fresh envelope starts on
+    every pool model (:func:`mine_hard_cases`): a curriculum that puts the rare failures into many iterations in a
+    row instead of one (prioritised replay of training cases, not of validation ones)."""
 
     iterations: int = 2500
     population: int = 48
@@ -232,6 +241,9 @@ class ESConfig:
     confirm_cases: int = 0
     edge_margin: float = 0.0
     edge_weight: float = 10.0
+    hard_cases: int = 0
+    hard_list: int = 16
+    mine_starts: int = 2
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -245,7 +257,8 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts", "confirm_cases"):
+        for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts", "confirm_cases",
+                     "hard_cases", "hard_list", "mine_starts"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
@@ -261,6 +274,11 @@ class ESConfig:
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
+        if self.hard_cases > self.starts - self.nominal_starts:
+            raise ValueError(f"hard_cases must be at most the envelope starts of an iteration "
+                             f"(starts - nominal_starts = {self.starts - self.nominal_starts}), got {self.hard_cases}")
+        if self.hard_cases and self.hard_list < 1:
+            raise ValueError(f"hard_list must be an integer >= 1 with hard_cases, got {self.hard_list!r}")
         for name in ("robust", "eval_corners"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -280,7 +298,8 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 
 #: Options added to ESConfig after runs began to save their settings: the value that reproduces a run saved before
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
-LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0}
+LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
+                                 "hard_cases": 0, "hard_list": 16, "mine_starts": 2}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
@@ -353,6 +372,40 @@ def iteration_starts(rng: np.random.Generator, config: ESConfig, iteration: int 
     models = rng.choice(config.model_pool, size=min(config.models_per_iteration, config.model_pool), replace=False)
     return [(-1 if k < config.nominal_starts else int(models[(k - config.nominal_starts) % len(models)]), seeds[k])
             for k in range(config.starts)]
+
+
+MINE_SEEDS = (3 * 10**6, 4 * 10**6)  # start seeds of the mined cases: outside the iterations' 10**6 .. 2 * 10**6
+
+
+def hardest(cases: list[tuple[int, int]], finished: np.ndarray, nearest: np.ndarray, cost: np.ndarray,
+            count: int) -> list[tuple[int, int]]:
+    """The ``count`` hardest of ``cases`` for one actor: the runs it did not finish first (the least distance
+    covered first, i.e. the highest cost), then the finished ones nearest to a road edge; ties keep their order."""
+    order = sorted(range(len(cases)), key=lambda k: (bool(finished[k]), -cost[k] if not finished[k] else nearest[k]))
+    return [cases[k] for k in order[:count]]
+
+
+def mine_hard_cases(drive: Any, hard: list[tuple[int, int]], config: ESConfig,
+                    iteration: int) -> list[tuple[int, int]]:
+    """The new hard list of :class:`ESConfig` ``hard_cases``: the ``hard_list`` hardest (:func:`hardest`) of the
+    current list and ``mine_starts`` fresh envelope starts (seeds :data:`MINE_SEEDS`) on every pool model, each case
+    (pool model, start seed). ``drive(cases)`` runs the current weights on them: (finished, nearest, cost)."""
+    rng = np.random.default_rng([config.seed, iteration, 89])
+    fresh = [(j, int(s)) for j in range(config.model_pool) for s in rng.integers(*MINE_SEEDS, config.mine_starts)]
+    cases = list(dict.fromkeys(hard + fresh))  # a case already in the list is run once
+    finished, nearest, cost = drive(cases)
+    return hardest(cases, finished, nearest, cost, config.hard_list)
+
+
+def with_hard_cases(starts: list[tuple[int, int]], hard: list[tuple[int, int]], config: ESConfig,
+                    iteration: int) -> list[tuple[int, int]]:
+    """``starts`` of a robust iteration with its last ``hard_cases`` envelope starts drawn from ``hard``."""
+    count = min(config.hard_cases, len(starts) - config.nominal_starts)
+    if not hard or count <= 0:
+        return starts
+    rng = np.random.default_rng([config.seed, iteration, 71])
+    picks = rng.choice(len(hard), size=count, replace=len(hard) < count)
+    return starts[:len(starts) - count] + [hard[int(i)] for i in picks]
 
 
 def candidate_costs(costs: np.ndarray, starts: list[tuple[int, int]], perturbed_weight: float) -> np.ndarray:
@@ -446,6 +499,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     theta = vector.flatten(actor_module.state_dict())
     adam = Adam(vector.size, es.lr)
     start_iteration, best_score, best_result, wall_before, cpu_before = 0, -math.inf, None, 0.0, 0.0
+    hard: list[tuple[int, int]] = []  # the hard list of ESConfig.hard_cases: (pool model, envelope start seed)
     env_steps = episodes = 0  # of the training rollouts (evaluations not counted)
     if resume:
         with np.load(state_file) as data:
@@ -455,6 +509,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             cpu_before = float(data["cpu"]) if "cpu" in data else 0.0
             env_steps = int(data["env_steps"]) if "env_steps" in data else 0
             episodes = int(data["episodes"]) if "episodes" in data else 0
+            hard = [(int(m), int(s)) for m, s in data["hard"]] if "hard" in data else []
         best_result = json.loads((out / "best" / "result.json").read_text()) if (out / "best").exists() else None
         log(f"resuming {out} at iteration {start_iteration}")
     out.mkdir(parents=True, exist_ok=True)
@@ -483,7 +538,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         buffer = io.BytesIO()
         np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration, best_score=best_score,
                  wall=wall_before + time.perf_counter() - t0, cpu=cpu_before + cpu_time() - c0,
-                 env_steps=env_steps, episodes=episodes)
+                 env_steps=env_steps, episodes=episodes, hard=np.array(hard, dtype=np.int64).reshape(-1, 2))
         write_atomic(state_file, buffer.getvalue())
 
     if start_iteration == 0:
@@ -493,12 +548,33 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         write_driver(out / "best", vector.state_dict(theta), config_sac, best_result)
         _history(out, best_result)
         log(_line(best_result, "start"))
+    def drive_cases(cases: list[tuple[int, int]], stage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The current weights on envelope starts of pool models (the hard-case mining): finished, nearest, cost."""
+        nonlocal env_steps, episodes
+        finished, nearest, cost = np.zeros(len(cases), bool), np.zeros(len(cases)), np.zeros(len(cases))
+        for model in sorted({m for m, _ in cases}):
+            index = [k for k, (m, _) in enumerate(cases) if m == model]
+            box = scaled(envelope, pool[model], stage)[0]
+            vec = vec_for(model, len(index), stage)
+            edge = np.zeros((1, len(index)))
+            run_cost, run_finished = population_costs(
+                vec, vector, theta[None], [cases[k][1] for k in index], options=box.start_options(),
+                obs_noise=box.obs_noise, noise_seed=cases[index[0]][1], nearest_out=edge)
+            finished[index], nearest[index], cost[index] = run_finished[0], edge[0], run_cost[0]
+            env_steps += int(vec.steps.sum())
+            episodes += vec.num_envs
+        return finished, nearest, cost
+
     for iteration in range(start_iteration, end):
+        if es.robust and es.hard_cases and not is_plain(es, iteration) and iteration % es.eval_every == 0:
+            hard = mine_hard_cases(partial(drive_cases, stage=ramp_stage(es, iteration)), hard, es, iteration)
         rng = np.random.default_rng([es.seed, iteration])
         eps = rng.standard_normal((iteration_shape(es, iteration)[0] // 2, vector.size))
         thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])
         batched = BatchedActor(vector.split(thetas))
         starts = iteration_starts(rng, es, iteration)
+        if es.hard_cases and not is_plain(es, iteration):
+            starts = with_hard_cases(starts, hard, es, iteration)
         costs = np.zeros((len(thetas), len(starts)))
         finished = np.zeros((len(thetas), len(starts)), dtype=bool)
         for model in sorted({m for m, _ in starts}):

@@ -408,6 +408,90 @@ def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypat
     assert calls == [[1000], [1000], [1000]] and best["iteration"] == 2  # without confirmation: the fastest
 
 
+def test_the_hard_list_holds_the_failures_first_then_the_runs_nearest_to_an_edge():
+    from agents.finetune import hardest
+
+    cases = [(0, 10), (1, 11), (0, 12), (2, 13), (1, 14)]
+    finished = np.array([True, False, True, True, False])
+    nearest = np.array([0.5, 0.0, 0.1, 0.9, 0.0])
+    cost = np.array([8.0, 22.0, 8.1, 7.9, 25.0])  # (1, 14) crashed sooner (less covered): the harder failure
+    assert hardest(cases, finished, nearest, cost, 4) == [(1, 14), (1, 11), (0, 12), (0, 10)]
+    assert hardest(cases, finished, nearest, cost, 9) == [(1, 14), (1, 11), (0, 12), (0, 10), (2, 13)]
+    assert hardest(cases, np.ones(5, bool), np.full(5, 0.3), cost, 2) == cases[:2]  # ties keep their order
+
+
+def test_hard_cases_take_the_place_of_the_last_envelope_starts():
+    from agents.finetune import ESConfig, with_hard_cases
+
+    starts = [(-1, 5), (3, 6), (7, 7), (3, 8)]
+    hard = [(9, 3_000_001), (4, 3_000_002)]
+    config = ESConfig(starts=4, nominal_starts=1, hard_cases=2)
+    mixed = with_hard_cases(starts, hard, config, iteration=1300)
+    assert mixed[:2] == starts[:2] and all(case in hard for case in mixed[2:])
+    assert mixed == with_hard_cases(starts, hard, config, iteration=1300)  # seeded by (seed, iteration)
+    assert with_hard_cases(starts, [], config, 1300) == starts  # nothing mined yet
+    assert with_hard_cases(starts, hard, ESConfig(starts=4, hard_cases=0), 1300) == starts
+    every = with_hard_cases(starts, hard, ESConfig(starts=4, nominal_starts=1, hard_cases=3), 1300)
+    assert every[0] == (-1, 5) and all(case in hard for case in every[1:])  # the nominal start always stays
+    with pytest.raises(ValueError, match="hard_cases must be at most the envelope starts"):
+        ESConfig(starts=4, nominal_starts=1, hard_cases=4).check()
+    with pytest.raises(ValueError, match="hard_cases must be an integer >= 0"):
+        ESConfig(hard_cases=-1).check()
+
+
+def test_mining_keeps_the_hardest_of_the_list_and_of_fresh_starts_on_every_pool_model():
+    from agents.finetune import MINE_SEEDS, ESConfig, mine_hard_cases
+
+    config = ESConfig(model_pool=3, mine_starts=2, hard_list=2)
+    old = [(1, 42)]
+    seen = []
+
+    def drive(cases):  # the old case finishes nearest the edge, the first fresh case on model 2 crashes
+        seen.append(list(cases))
+        crash = next(k for k, (m, _) in enumerate(cases) if m == 2)
+        finished = np.array([k != crash for k in range(len(cases))])
+        nearest = np.array([0.05 if c == (1, 42) else 1.0 for c in cases])
+        return finished, nearest, np.full(len(cases), 9.0)
+
+    new = mine_hard_cases(drive, old, config, iteration=1210)
+    cases = seen[0]
+    assert cases[0] == (1, 42) and len(cases) == 1 + 3 * 2
+    assert sorted(m for m, _ in cases[1:]) == [0, 0, 1, 1, 2, 2]  # mine_starts fresh starts per pool model
+    assert all(MINE_SEEDS[0] <= s < MINE_SEEDS[1] for _, s in cases[1:])
+    assert new == [next(c for c in cases if c[0] == 2), (1, 42)]
+    assert mine_hard_cases(drive, old, config, 1210) == new and seen[1] == cases  # seeded by (seed, iteration)
+    mine_hard_cases(drive, old, config, 1220)
+    assert seen[2][0] == (1, 42) and seen[2][1:] != cases[1:]  # fresh starts at every mining
+
+
+def test_a_fine_tuning_with_hard_cases_trains_on_them_and_resumes_with_its_list(tmp_path, monkeypatch):
+    import agents.finetune as ft
+
+    tiny = dict(iterations=4, population=4, starts=2, plain_iterations=0, eval_every=2, eval_starts=1,
+                model_pool=2, mine_starts=1, hard_list=2, hard_cases=1, eval_corners=False)
+    calls = []
+    real = ft.population_costs
+
+    def spy(vec, actor, thetas, seeds, **kwargs):
+        calls.append((len(thetas), list(seeds)))
+        return real(vec, actor, thetas, seeds, **kwargs)
+
+    monkeypatch.setattr(ft, "population_costs", spy)
+    ft.finetune(4, "fwd", tmp_path / "whole", config=ft.ESConfig(**tiny), log=lambda _: None)
+    mined = [s for p, seeds in calls if p == 1 for s in seeds]
+    trained = [s for p, seeds in calls if p == 4 for s in seeds]
+    assert len(mined) == 2 + 4  # at iteration 0 the 2 fresh starts, at 2 the list of 2 and 2 fresh ones
+    assert all(ft.MINE_SEEDS[0] <= s < ft.MINE_SEEDS[1] for s in mined)
+    assert sum(ft.MINE_SEEDS[0] <= s < ft.MINE_SEEDS[1] for s in trained) == 4  # one hard start per iteration
+    with np.load(tmp_path / "whole" / ft.CHECKPOINT) as state:
+        whole, hard = state["theta"], state["hard"]
+        assert int(state["episodes"]) == 4 * 4 * 2 + 6 and hard.shape == (2, 2)
+    ft.finetune(4, "fwd", tmp_path / "paused", config=ft.ESConfig(**tiny), stop_at=2, log=lambda _: None)
+    ft.finetune(4, "fwd", tmp_path / "paused", config=ft.ESConfig(**tiny), resume=True, log=lambda _: None)
+    with np.load(tmp_path / "paused" / ft.CHECKPOINT) as state:
+        assert np.array_equal(state["theta"], whole) and np.array_equal(state["hard"], hard)
+
+
 def test_an_evaluation_that_cannot_beat_the_kept_actor_skips_the_other_runs(monkeypatch):
     import agents.training as training
     from agents import SACDriver, model_folder
