@@ -213,11 +213,13 @@ class ESConfig:
     iterations, every start) whose axles came nearer than that to a road edge pays ``edge_weight`` [s/m] times the
     shortfall on top of its time (:func:`population_costs`): a margin to the edge, which grip, mass and starts the
     driver was not tuned for eat into (the kept-actor choice is unchanged: the env's own rules). With
-    ``hard_cases`` > 0 (robust runs) the last ``hard_cases`` envelope starts of every robust iteration are instead
-    drawn from a list of the ``hard_list`` cases (pool model, envelope start) that the current weights came nearest
-    to failing, mined every ``eval_every`` iterations from that list and ``mine_starts`` fresh envelope starts on
-    every pool model (:func:`mine_hard_cases`): a curriculum that puts the rare failures into many iterations in a
-    row instead of one (prioritised replay of training cases, not of validation ones)."""
+    ``hard_cases`` > 0 (robust runs) the last ``hard_cases`` envelope starts of every robust iteration (all of
+    them where there are fewer) are instead drawn from a list of the ``hard_list`` cases (pool model, envelope
+    start) that the current weights came nearest to failing, mined every ``eval_every`` iterations from that list
+    and ``mine_starts`` fresh envelope starts on every pool model (:func:`mine_hard_cases`): a curriculum that puts
+    the rare failures into many iterations in a row instead of one (prioritised replay of training cases, not of
+    validation ones; README findings: with 2 of the 5 envelope starts from the list, the fast iterates finish
+    their validation cases again)."""
 
     iterations: int = 2500
     population: int = 48
@@ -241,7 +243,7 @@ class ESConfig:
     confirm_cases: int = 0
     edge_margin: float = 0.0
     edge_weight: float = 10.0
-    hard_cases: int = 0
+    hard_cases: int = 2
     hard_list: int = 16
     mine_starts: int = 2
 
@@ -274,9 +276,6 @@ class ESConfig:
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
-        if self.hard_cases > self.starts - self.nominal_starts:
-            raise ValueError(f"hard_cases must be at most the envelope starts of an iteration "
-                             f"(starts - nominal_starts = {self.starts - self.nominal_starts}), got {self.hard_cases}")
         if self.hard_cases and self.hard_list < 1:
             raise ValueError(f"hard_list must be an integer >= 1 with hard_cases, got {self.hard_list!r}")
         for name in ("robust", "eval_corners"):

@@ -243,8 +243,14 @@ def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
         pytest.xfail(MADE_BEFORE_THE_SETTINGS_RECORD)
     seed = meta.get("kept_seed", meta["seed"])
     recorded = {**LATER_OPTIONS, **meta["settings"]["es"]}  # an option added since the record: its earlier value
-    assert recorded == json.loads(json.dumps(asdict(ESConfig(seed=seed))))
+    today = json.loads(json.dumps(asdict(ESConfig(seed=seed))))
     assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))
+    assert recorded.keys() == today.keys()
+    changed = sorted(k for k in today if recorded[k] != today[k])
+    # the only differences allowed: options whose default changed after the record, at their earlier value
+    assert all(k in LATER_OPTIONS and recorded[k] == LATER_OPTIONS[k] for k in changed), changed
+    if changed:
+        pytest.xfail(f"made before today's defaults of {', '.join(changed)}")
 
 
 def test_every_cell_ships_both_pure_rl_driver_families():
@@ -337,7 +343,8 @@ def test_the_plain_iterations_can_spread_their_runs_over_more_candidates(tmp_pat
     # 2 plain iterations of 6 candidates x 1 start, then 1 robust one of 4 x 2: 2 * 6 + 4 * 2 runs
     out = tmp_path / "es"
     finetune(4, "fwd", out, config=ESConfig(iterations=3, population=4, starts=2, plain_population=6, plain_starts=1,
-                                            plain_iterations=2, eval_every=1, eval_starts=1, model_pool=1),
+                                            plain_iterations=2, eval_every=1, eval_starts=1, model_pool=1,
+                                            hard_cases=0),  # no mining runs: those are counted in the hard-case test
              log=lambda _: None)
     with np.load(out / CHECKPOINT) as state:
         assert int(state["episodes"]) == 2 * 6 + 4 * 2 and int(state["iteration"]) == 3
@@ -433,8 +440,7 @@ def test_hard_cases_take_the_place_of_the_last_envelope_starts():
     assert with_hard_cases(starts, hard, ESConfig(starts=4, hard_cases=0), 1300) == starts
     every = with_hard_cases(starts, hard, ESConfig(starts=4, nominal_starts=1, hard_cases=3), 1300)
     assert every[0] == (-1, 5) and all(case in hard for case in every[1:])  # the nominal start always stays
-    with pytest.raises(ValueError, match="hard_cases must be at most the envelope starts"):
-        ESConfig(starts=4, nominal_starts=1, hard_cases=4).check()
+    assert with_hard_cases(starts, hard, ESConfig(starts=4, nominal_starts=1, hard_cases=9), 1300)[0] == (-1, 5)
     with pytest.raises(ValueError, match="hard_cases must be an integer >= 0"):
         ESConfig(hard_cases=-1).check()
 
