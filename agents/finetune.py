@@ -547,22 +547,36 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         write_driver(out / "best", vector.state_dict(theta), config_sac, best_result)
         _history(out, best_result)
         log(_line(best_result, "start"))
-    def drive_cases(cases: list[tuple[int, int]], stage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The current weights on envelope starts of pool models (the hard-case mining): finished, nearest, cost."""
+
+    def rollouts(thetas: np.ndarray, starts: list[tuple[int, int]], stage: float,
+                 batched: BatchedActor | None = None, edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every candidate of ``thetas`` on ``starts`` (model, seed), one batched rollout per model (pool models at
+        ramp ``stage``), counted as training runs: costs, finished and (with ``edges``, else zeros) the nearest edge
+        distance, each (P, K)."""
         nonlocal env_steps, episodes
-        finished, nearest, cost = np.zeros(len(cases), bool), np.zeros(len(cases)), np.zeros(len(cases))
-        for model in sorted({m for m, _ in cases}):
-            index = [k for k, (m, _) in enumerate(cases) if m == model]
-            box = scaled(envelope, pool[model], stage)[0]
-            vec = vec_for(model, len(index), stage)
-            edge = np.zeros((1, len(index)))
-            run_cost, run_finished = population_costs(
-                vec, vector, theta[None], [cases[k][1] for k in index], options=box.start_options(),
-                obs_noise=box.obs_noise, noise_seed=cases[index[0]][1], nearest_out=edge)
-            finished[index], nearest[index], cost[index] = run_finished[0], edge[0], run_cost[0]
+        shape = (len(thetas), len(starts))
+        costs, finished, nearest = np.zeros(shape), np.zeros(shape, dtype=bool), np.zeros(shape)
+        for model in sorted({m for m, _ in starts}):
+            index = [k for k, (m, _) in enumerate(starts) if m == model]
+            model_stage = stage if model >= 0 else 1.0
+            box = scaled(envelope, pool[model], model_stage)[0] if model >= 0 else envelope
+            options = None if model == -1 else (RANDOM_START if model == -2 else box.start_options())
+            noise = box.obs_noise if model >= 0 else 0.0
+            vec = vec_for(model, len(thetas) * len(index), model_stage)
+            edge = np.zeros((len(thetas), len(index)))
+            costs[:, index], finished[:, index] = population_costs(
+                vec, vector, thetas, [starts[k][1] for k in index], options=options,
+                obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched, edge_margin=es.edge_margin,
+                edge_weight=es.edge_weight, nearest_out=edge if edges else None)
+            nearest[:, index] = edge
             env_steps += int(vec.steps.sum())
             episodes += vec.num_envs
-        return finished, nearest, cost
+        return costs, finished, nearest
+
+    def drive_cases(cases: list[tuple[int, int]], stage: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The current weights on envelope starts of pool models (the hard-case mining): finished, nearest, cost."""
+        costs, finished, nearest = rollouts(theta[None], cases, stage, edges=True)
+        return finished[0], nearest[0], costs[0]
 
     for iteration in range(start_iteration, end):
         if es.robust and es.hard_cases and not is_plain(es, iteration) and iteration % es.eval_every == 0:
@@ -574,21 +588,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         starts = iteration_starts(rng, es, iteration)
         if es.hard_cases and not is_plain(es, iteration):
             starts = with_hard_cases(starts, hard, es, iteration)
-        costs = np.zeros((len(thetas), len(starts)))
-        finished = np.zeros((len(thetas), len(starts)), dtype=bool)
-        for model in sorted({m for m, _ in starts}):
-            index = [k for k, (m, _) in enumerate(starts) if m == model]
-            stage = ramp_stage(es, iteration) if model >= 0 else 1.0
-            box = scaled(envelope, pool[model], stage)[0] if model >= 0 else envelope
-            options = None if model == -1 else (RANDOM_START if model == -2 else box.start_options())
-            noise = box.obs_noise if model >= 0 else 0.0
-            vec = vec_for(model, len(thetas) * len(index), stage)
-            costs[:, index], finished[:, index] = population_costs(
-                vec, vector, thetas, [starts[k][1] for k in index], options=options,
-                obs_noise=noise, noise_seed=starts[index[0]][1], batched=batched, edge_margin=es.edge_margin,
-                edge_weight=es.edge_weight)
-            env_steps += int(vec.steps.sum())
-            episodes += vec.num_envs
+        costs, finished, _ = rollouts(thetas, starts, ramp_stage(es, iteration), batched)
         mean_cost = candidate_costs(costs, starts, es.perturbed_weight)
         theta = theta + adam.step(es_gradient(eps, mean_cost, es.sigma))
         result = None
