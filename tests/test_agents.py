@@ -200,10 +200,8 @@ def test_shipped_default_driver_was_made_with_the_default_candidates(tyre, layou
 #: One-command drivers shipped although they miss the 100 % robustness target (the issue: ship the robust driver as
 #: the default and report the trade-off): cell -> (runs of the robustness set it may leave unfinished, why). The
 #: test fails when such a driver does worse, and when it finishes every run (then the entry goes).
-SHORT_OF_ROBUSTNESS = {
-    (3, "awd"): (1, "49/50: off road at 3.0 s on the corner model mass +10 %, inertia -10 %, D +5 % (seed 505)"),
-    (4, "awd"): (1, "49/50: off road at 2.4 s from a doubled-box start on a mixed model (robustness-set seed 411)"),
-}
+#: Empty since dirt AWD and gravel AWD were made again with the hard cases: every default driver finishes every run.
+SHORT_OF_ROBUSTNESS: dict[tuple[int, str], tuple[int, str]] = {}
 
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
