@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from eval.leaderboard import RESULTS, cells_argument, robustness_runs  # noqa: E402
 from uturn_env.dynamics import ALPHA, SN, V  # noqa: E402
-from uturn_env.env import START_SPEED  # noqa: E402
+from uturn_env.env import START_SPEED, UTurnEnv  # noqa: E402
 from uturn_env.files import write_atomic  # noqa: E402
 from uturn_env.paper import CELLS  # noqa: E402
 from uturn_env.robustness import ENVELOPE, Case, envelope_draw  # noqa: E402
@@ -94,9 +94,9 @@ def start_conditions(tyre: int, layout: str, cases: list[Case]) -> np.ndarray:
     reset, without driving)."""
     out = []
     for case in cases:
-        env = case.env(tyre, layout)
-        env.reset(seed=case.seed, options=case.options)
-        car: Any = env.unwrapped
+        # the reset alone: the numpy step, so that no case's model is compiled (2400 of them for the report)
+        car = UTurnEnv(layout=layout, backend="numpy", **case.model.env_kwargs(tyre))
+        car.reset(seed=case.seed, options=case.options)
         state = car.state
         out.append((state[V] - START_SPEED, state[SN], state[ALPHA]))
     return np.array(out)

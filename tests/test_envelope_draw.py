@@ -75,6 +75,16 @@ def test_start_conditions_are_the_resets_of_the_doubled_box():
     half = np.array([2.0, 1.0, 0.1])  # twice RANDOM_START: speed +-2 m/s, offset +-1 m, heading +-0.1 rad
     assert np.all(np.abs(starts) <= half) and np.all(starts.max(axis=0) > 0.8 * half)
     assert np.all(starts.min(axis=0) < -0.8 * half)
+    # each one the start of the case's own env (its model, the compiled step, its sensor noise) after its reset
+    from uturn_env.dynamics import ALPHA, SN, V
+    from uturn_env.env import START_SPEED
+
+    for k in (0, 17, 59):
+        case = envelope_draw(60)[k]
+        env = case.env(2, "fwd")
+        env.reset(seed=case.seed, options=case.options)
+        state = env.unwrapped.state
+        assert np.array_equal(starts[k], [state[V] - START_SPEED, state[SN], state[ALPHA]])
 
 
 @pytest.mark.parametrize("module", ["eval.envelope_draw", "eval.grip", "eval.time_loss", "eval.tracker"])
