@@ -49,7 +49,7 @@ def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
 SOURCES: dict[str, tuple[str, str | None]] = {
     "leaderboard": ("leaderboard.md", "## Summary"), "seeds": ("seeds.md", None), "training": ("training.md", None),
     "shipped": ("shipped.md", None), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
-    "time_loss": ("time_loss.md", None),
+    "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None),
 }
 
 

@@ -11,12 +11,19 @@ driver, :func:`agents.load`), ``sac``, ``reference``, ``ocp``, ``run:<name>``, `
 :class:`uturn_env.render.GhostRenderer`. The clip runs until the later of the two finishes (or the driver's run
 ends), then holds the last frame ``--hold`` seconds. GIFs are written with Pillow (a matplotlib dependency), MP4
 with imageio and imageio-ffmpeg (``pip install "uturn-gym[video]"``).
+
+A clip made into ``results/videos/`` (no ``--out``) is recorded in ``results/videos/videos.{json,md}``: the
+command that made it, the driver (and the sha256 of its weights, for the shipped ones), its time and the
+optimum's. The README's clip table comes from ``videos.md``, and a test checks that each clip there shows the
+driver shipped now.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import shlex
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -27,12 +34,15 @@ import numpy as np
 from uturn_env import TYRES, UTurnEnv
 from uturn_env.dynamics import N_SIM, N_STATES, SN, SS, STEER, TORQUE
 from uturn_env.evaluation import Episode, rollout
-from uturn_env.files import atomic_path
+from uturn_env.files import atomic_path, write_atomic
 from uturn_env.ocp import OCPResult, load_optimum
 from uturn_env.render import GhostRenderer
 from uturn_env.road import Road
 
 DEFAULT_DRIVER = "sac-es"
+#: Where the README's clips live, and their record (what each clip shows; written by :func:`record_clip`).
+VIDEOS = Path(__file__).resolve().parents[1] / "results" / "videos"
+INDEX_JSON, INDEX_MD = "videos.json", "videos.md"
 
 
 def make_driver(spec: str, tyre: int, layout: str) -> Any:
@@ -168,8 +178,46 @@ def make_video(tyre: int, layout: str, driver: str = DEFAULT_DRIVER, out: Path |
     times = frame_times(episode, optimum, fps, hold)
     label = caption(driver, episode, optimum) + f"\n{TYRES[int(tyre)].name}, {layout.upper()}"
     frames = [_shrink(f, width) for f in render_frames(episode, optimum, env.road, env.model, times, label)]
-    out = Path(out) if out is not None else Path("results") / "videos" / f"tyre{int(tyre)}_{layout}.gif"
+    out = Path(out) if out is not None else VIDEOS / f"tyre{int(tyre)}_{layout}.gif"
     return write_video(frames, out, fps, colours), episode, len(frames)
+
+
+def record_clip(path: Path, tyre: int, layout: str, driver: str, episode: Episode, command: str,
+                folder: Path | None = None) -> dict[str, Any]:
+    """Add (or replace) the row of the clip ``path`` in ``folder``'s (:data:`VIDEOS`) videos.json and rewrite
+    videos.md from it, atomically; returns the row. The shipped drivers (``sac-es``, ``sac``) are recorded with the
+    sha256 of their weights, so that a clip of a driver shipped since can be told apart."""
+    import agents
+    from eval.envelope_draw import weights_digest
+
+    folder = VIDEOS if folder is None else Path(folder)
+    index = folder / INDEX_JSON
+    rows = {r["file"]: r for r in json.loads(index.read_text())} if index.exists() else {}
+    shipped = driver in agents.VARIANTS
+    row = {"file": Path(path).name, "tyre": int(tyre), "layout": layout, "driver": driver,
+           "weights": weights_digest(agents.model_folder(tyre, layout, driver)) if shipped else None,
+           "time": float(episode.time) if episode.finished else None, "termination": episode.termination,
+           "optimum": float(load_optimum(tyre, layout).manoeuvre_time), "command": command}
+    rows[row["file"]] = row
+    ordered = sorted(rows.values(), key=lambda r: r["file"])
+    write_atomic(index, json.dumps(ordered, indent=2) + "\n")
+    write_atomic(folder / INDEX_MD, index_markdown(ordered))
+    return row
+
+
+def index_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """videos.md: one line per recorded clip."""
+    lines = ["# The clips in results/videos", "",
+             "Written by `python -m eval.video` for each clip made into this folder (see its docstring): the driver's "
+             "nominal run (Table 3 start) against the OCP optimum.", "",
+             "| clip | cell | driver | time [s] | optimum [s] | gap [%] | made by |",
+             "|---|---|---|---:|---:|---:|---|"]
+    for r in rows:
+        time = f"{r['time']:.3f}" if r["time"] is not None else f"DNF ({r['termination']})"
+        gap = f"{100 * (r['time'] / r['optimum'] - 1):+.2f}" if r["time"] is not None else "-"
+        lines.append(f"| `{r['file']}` | {TYRES[r['tyre']].name}, {r['layout'].upper()} | {r['driver']} | {time} | "
+                     f"{r['optimum']:.3f} | {gap} | `{r['command']}` |")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -189,6 +237,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--colours must be within 2-256")
     path, episode, count = make_video(args.tyre, args.layout.lower(), args.driver, args.out, args.fps, args.hold,
                                       args.width, args.colours)
+    if args.out is None:  # a clip of results/videos: recorded with the command that made it
+        record_clip(path, args.tyre, args.layout.lower(), args.driver, episode,
+                    shlex.join(["python", "-m", "eval.video", *(sys.argv[1:] if argv is None else argv)]))
     result = f"{episode.time:.3f} s" if episode.finished else episode.termination
     print(f"{path}: {count} frames at {args.fps:g} fps, {path.stat().st_size / 1024:.0f} KiB "
           f"(driver {args.driver}: {result})")

@@ -69,3 +69,50 @@ def test_mp4_frame_count(tmp_path):
     frames = [np.full((480, 640, 3), 40 * k, dtype=np.uint8) for k in range(5)]
     out = write_video(frames, tmp_path / "clip.mp4", fps=10.0)
     assert iio.imread(out, plugin="FFMPEG").shape[0] == 5
+
+
+def test_a_clip_made_into_the_videos_folder_is_recorded_with_its_command(run, tmp_path, monkeypatch):
+    import json
+
+    import eval.video as video
+
+    episode, optimum, _ = run
+    monkeypatch.setattr(video, "VIDEOS", tmp_path)
+    argv = ["--tyre", str(TYRE), "--layout", LAYOUT, "--driver", "reference", "--fps", "2", "--hold", "0"]
+    assert video.main(argv) == 0
+    other = video.make_video(TYRE, LAYOUT, "reference", tmp_path / "elsewhere.gif", fps=2.0, hold=0.0)[0]
+    assert other.exists()  # an explicit --out is not a README clip: not recorded
+    rows = json.loads((tmp_path / video.INDEX_JSON).read_text())
+    assert [r["file"] for r in rows] == [f"tyre{TYRE}_{LAYOUT}.gif"] and (tmp_path / rows[0]["file"]).exists()
+    row = rows[0]
+    assert row["time"] == pytest.approx(episode.time, abs=1e-12) and row["optimum"] == optimum.manoeuvre_time
+    assert row["weights"] is None and row["driver"] == "reference"  # not a shipped driver: no weights to name
+    assert row["command"] == "python -m eval.video " + " ".join(argv)
+    assert f"| `{row['file']}` |" in (tmp_path / video.INDEX_MD).read_text()
+
+
+def test_the_readme_clips_show_the_drivers_shipped_now():
+    """Each clip of the README is recorded, and its record names the weights of the driver shipped today, with that
+    driver's nominal time on the leaderboard (another command's results file)."""
+    import json
+    import re
+
+    import agents
+    from eval.envelope_draw import weights_digest
+    from eval.video import INDEX_JSON, VIDEOS
+
+    readme = (VIDEOS.parents[1] / "README.md").read_text()
+    shown = sorted(set(re.findall(r"\(results/videos/([\w.]+)\)", readme)))
+    rows = {r["file"]: r for r in json.loads((VIDEOS / INDEX_JSON).read_text())}
+    assert shown and set(shown) <= set(rows), set(shown) - set(rows)
+    board = json.loads((VIDEOS.parent / "leaderboard.json").read_text())["rows"]
+    for name in shown:
+        row = rows[name]
+        assert (VIDEOS / name).is_file() and row["driver"] in agents.VARIANTS
+        assert row["weights"] == weights_digest(agents.model_folder(row["tyre"], row["layout"], row["driver"])), \
+            f"{name} shows a driver no longer shipped: make it again with {row['command']}"
+        nominal = next(b for b in board if (b["tyre"], b["layout"], b["driver"]) == (row["tyre"], row["layout"],
+                                                                                      row["driver"]))
+        # within a microsecond: the leaderboard rows of cells not re-run since were driven with other package
+        # versions, which move a nominal run by ~1e-8 s (README, training section)
+        assert row["time"] == pytest.approx(nominal["time_s"], abs=1e-6)
