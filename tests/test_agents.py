@@ -175,11 +175,8 @@ def test_every_shipped_default_driver_was_made_by_the_one_command():
 #: Default drivers made by the one command before it screened two candidates (``--candidates 1`` then, the only
 #: pipeline): cell -> why it is still shipped. The test below fails for them until they are made again, and for
 #: any other cell whose driver was not made with today's default candidates.
-MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {
-    # the rule: the robust driver is the default; the faster one is reported (results/seeds.md)
-    (4, "fwd"): "the two-candidate command kept seed 1 (+1.30 %) but it finishes 47/50 robustness runs; seed 0 "
-                "(this driver, the first candidate of the same command, 50/50) stays the default",
-}
+#: Empty since gravel FWD was made again by today's two-candidate command.
+MADE_WITH_ONE_CANDIDATE: dict[tuple[int, str], str] = {}
 
 
 @pytest.mark.parametrize("tyre,layout", SHIPPED_ES)
