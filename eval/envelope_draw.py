@@ -28,7 +28,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -95,9 +95,9 @@ def start_conditions(tyre: int, layout: str, cases: list[Case]) -> np.ndarray:
     out = []
     for case in cases:
         # the reset alone: the numpy step, so that no case's model is compiled (2400 of them for the report)
-        car = UTurnEnv(layout=layout, backend="numpy", **case.model.env_kwargs(tyre))
+        car = case.env(tyre, layout, backend="numpy")
         car.reset(seed=case.seed, options=case.options)
-        state = car.state
+        state = cast(UTurnEnv, car.unwrapped).state
         out.append((state[V] - START_SPEED, state[SN], state[ALPHA]))
     return np.array(out)
 

@@ -182,15 +182,14 @@ def make_video(tyre: int, layout: str, driver: str = DEFAULT_DRIVER, out: Path |
     return write_video(frames, out, fps, colours), episode, len(frames)
 
 
-def record_clip(path: Path, tyre: int, layout: str, driver: str, episode: Episode, command: str,
-                folder: Path | None = None) -> dict[str, Any]:
-    """Add (or replace) the row of the clip ``path`` in ``folder``'s (:data:`VIDEOS`) videos.json and rewrite
+def record_clip(path: Path, tyre: int, layout: str, driver: str, episode: Episode, command: str) -> dict[str, Any]:
+    """Add (or replace) the row of the clip ``path`` in :data:`VIDEOS`' videos.json and rewrite
     videos.md from it, atomically; returns the row. The shipped drivers (``sac-es``, ``sac``) are recorded with the
     sha256 of their weights, so that a clip of a driver shipped since can be told apart."""
     import agents
     from eval.envelope_draw import weights_digest
 
-    folder = VIDEOS if folder is None else Path(folder)
+    folder = VIDEOS
     index = folder / INDEX_JSON
     rows = {r["file"]: r for r in json.loads(index.read_text())} if index.exists() else {}
     shipped = driver in agents.VARIANTS

@@ -114,8 +114,11 @@ class Case:
     options: dict[str, float] | None
     obs_noise: float = 0.0
 
-    def env(self, tyre: int, layout: str, control_period: float = 0.05) -> gym.Env:
-        env: gym.Env = UTurnEnv(layout=layout, control_period=control_period, **self.model.env_kwargs(tyre))
+    def env(self, tyre: int, layout: str, control_period: float = 0.05, backend: str = "auto") -> gym.Env:
+        """The case's car in ``tyre`` / ``layout``, with its observation noise; ``backend`` as in
+        :class:`~uturn_env.env.UTurnEnv` (the numpy step builds without a compile, for resets alone)."""
+        env: gym.Env = UTurnEnv(layout=layout, control_period=control_period, backend=backend,
+                                **self.model.env_kwargs(tyre))
         return NoisyObservation(env, self.obs_noise) if self.obs_noise else env
 
 
