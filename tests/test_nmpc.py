@@ -99,3 +99,15 @@ def test_bad_settings_are_refused(settings, name):
 
     with pytest.raises(ValueError, match=name):
         NMPCTracker(UTurnEnv(*CELL), tracker_reference(*CELL), tuned_weights(*CELL), settings)
+
+
+def test_an_episode_does_not_depend_on_the_episodes_driven_before(nmpc):
+    """reset() starts every episode from the same driver state: the QP solver hot-starts from the previous QP within
+    an episode only, so a run is the same from a fresh driver and after other runs (the leaderboard's and the
+    tuning's counts do not depend on the order of their episodes)."""
+    env = UTurnEnv(*CELL)
+    options = dict(RANDOM_START)
+    fresh = rollout(env, make_nmpc(*CELL), seed=1005, options=options)
+    rollout(env, nmpc, seed=1002, options=options)  # another episode first
+    after = rollout(env, nmpc, seed=1005, options=options)
+    assert np.array_equal(after.states, fresh.states)

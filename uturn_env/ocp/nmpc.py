@@ -130,7 +130,8 @@ class NMPCTracker:
         options: dict[str, Any] = {"error_on_fail": False, "printLevel": "none", "sparse": False,
                                    "hessian_type": "posdef"}
         # qpOASES hot-starts every QP from the previous one and, once one has failed, refuses the next ones
-        # ("unable to perform homotopy"): a failed QP is retried once on a fresh solver, which is kept
+        # ("unable to perform homotopy"): a failed QP is retried once on a fresh solver, which is kept; reset()
+        # starts every episode on a fresh one, so that a run does not depend on the runs driven before it
         self._new_qp = lambda: ca.conic("nmpc", "qpoases", pattern, options)
         self._qp = self._new_qp()
         self._proj_rows = list(TRACKED)
@@ -143,6 +144,7 @@ class NMPCTracker:
 
     def reset(self) -> None:
         self._plan = None
+        self._qp = self._new_qp()
 
     def _at_ss(self, ss: np.ndarray, table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``table`` (rows at the reference points) linearly interpolated at ss (held at the ends), and the nearest
