@@ -189,8 +189,7 @@ def record_clip(path: Path, tyre: int, layout: str, driver: str, episode: Episod
     import agents
     from eval.envelope_draw import weights_digest
 
-    folder = VIDEOS
-    index = folder / INDEX_JSON
+    index = VIDEOS / INDEX_JSON
     rows = {r["file"]: r for r in json.loads(index.read_text())} if index.exists() else {}
     shipped = driver in agents.VARIANTS
     row = {"file": Path(path).name, "tyre": int(tyre), "layout": layout, "driver": driver,
@@ -200,7 +199,7 @@ def record_clip(path: Path, tyre: int, layout: str, driver: str, episode: Episod
     rows[row["file"]] = row
     ordered = sorted(rows.values(), key=lambda r: r["file"])
     write_atomic(index, json.dumps(ordered, indent=2) + "\n")
-    write_atomic(folder / INDEX_MD, index_markdown(ordered))
+    write_atomic(VIDEOS / INDEX_MD, index_markdown(ordered))
     return row
 
 
