@@ -111,3 +111,13 @@ def test_an_episode_does_not_depend_on_the_episodes_driven_before(nmpc):
     rollout(env, nmpc, seed=1002, options=options)  # another episode first
     after = rollout(env, nmpc, seed=1005, options=options)
     assert np.array_equal(after.states, fresh.states)
+
+
+def test_a_new_episode_prints_nothing(nmpc, capfd):
+    """reset() makes a fresh qpOASES solver, which prints its copyright banner on the C stdout whatever its
+    printLevel; a leaderboard run resets the driver for every episode, so the banner must not get through."""
+    capfd.readouterr()
+    nmpc.reset()
+    nmpc.reset()
+    captured = capfd.readouterr()
+    assert captured.out == "" and captured.err == ""

@@ -38,6 +38,8 @@ milliseconds at N = 15 (``eval.tracker`` measures it), well inside the 50 ms con
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from typing import Any
 
@@ -94,6 +96,14 @@ def nmpc_settings(tyre: int, layout: str, point: tuple[int, float] | None = None
     return NMPCSettings(horizon=point[0], speed_weight=point[1])
 
 
+def _quietly(make: Any) -> Any:
+    """``make()`` without the copyright banner qpOASES prints for every new solver whatever its printLevel (CasADi
+    writes it to Python's ``sys.stdout``; reset() makes a solver per episode, so a leaderboard run would print it
+    hundreds of times)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        return make()
+
+
 class NMPCTracker:
     """``nmpc(obs) -> action``: the NMPC of a cell (module docstring); ``reset()`` at every episode start."""
 
@@ -132,7 +142,7 @@ class NMPCTracker:
         # qpOASES hot-starts every QP from the previous one and, once one has failed, refuses the next ones
         # ("unable to perform homotopy"): a failed QP is retried once on a fresh solver, which is kept; reset()
         # starts every episode on a fresh one, so that a run does not depend on the runs driven before it
-        self._new_qp = lambda: ca.conic("nmpc", "qpoases", pattern, options)
+        self._new_qp = lambda: _quietly(lambda: ca.conic("nmpc", "qpoases", pattern, options))
         self._qp = self._new_qp()
         self._proj_rows = list(TRACKED)
         self._buffers = [np.zeros((1, N_SIM)), np.zeros((1, 2)), np.zeros((1, N_SIM)), np.zeros((1, 27)),
