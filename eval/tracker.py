@@ -49,7 +49,7 @@ from uturn_env.ocp.headroom import (  # noqa: E402
     tracker_reference,
 )
 from uturn_env.ocp.mpc import MPC_GRID, TUNED_MPC, make_mpc, mpc_settings  # noqa: E402
-from uturn_env.ocp.nmpc import NMPC_GRID, TUNED_NMPC, make_nmpc, nmpc_settings  # noqa: E402
+from uturn_env.ocp.nmpc import NMPC_GRID, make_nmpc, nmpc_settings  # noqa: E402
 from uturn_env.ocp.tracker import (  # noqa: E402
     TUNED,
     TUNING_GRID,
@@ -239,9 +239,10 @@ def tune_mpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[Any, .
 def tune_nmpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[int, float]]:
     """For each cell the first point (horizon, speed weight) of NMPC_GRID with the most finished starts on
     TUNING_SEEDS (around the cell's tracker reference)."""
+    in_use = {cell: (nmpc_settings(*cell).horizon, nmpc_settings(*cell).speed_weight) for cell in cells}
     return _grid_search(cells, NMPC_GRID,
                         lambda t, lay, ref, lin, point: make_nmpc(t, lay, settings=nmpc_settings(t, lay, point)),
-                        TUNED_NMPC, "TUNED_NMPC", verbose=True)
+                        in_use, "TUNED_NMPC (or the defaults)", verbose=True)
 
 
 def tune_headroom(cells: list[tuple[int, str]]) -> dict[tuple[int, str], float]:
