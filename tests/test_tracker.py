@@ -185,3 +185,17 @@ def test_headroom_rejects_a_bad_steer_limit():
     for bad in (0.0, 1.5, True, "0.9"):
         with pytest.raises(ValueError, match="steer_limit"):
             tracker_reference(2, "rwd", bad)  # type: ignore[arg-type]
+
+
+def test_more_tuning_starts_extend_the_tuning_seeds_and_bad_counts_are_refused():
+    from eval.leaderboard import RANDOM_STARTS
+    from eval.tracker import tuning_seeds
+    from uturn_env.ocp.tracker import TUNING_SEEDS
+
+    assert tuning_seeds() == TUNING_SEEDS
+    longer = tuning_seeds(60)
+    assert longer[:len(TUNING_SEEDS)] == TUNING_SEEDS and len(set(longer)) == 60
+    assert not set(longer) & set(RANDOM_STARTS)  # never the leaderboard's randomised starts
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="tuning starts"):
+            tuning_seeds(bad)

@@ -25,9 +25,10 @@ STEER_LIMIT_GRID: tuple[float, ...] = (1.0, 0.9, 0.8, 0.7)
 #: Per cell (tyre, layout): the steer limit of its tracker reference; a cell not in it uses 1 (the shipped env
 #: optimum). Chosen by measurement (``python -m eval.tracker --tune-headroom``): for each cell that misses the
 #: randomised-start target, the first limit of :data:`STEER_LIMIT_GRID` whose ``ocp-tracker`` (the NMPC of
-#: :mod:`uturn_env.ocp.nmpc` with the cell's ``TUNED_NMPC``) finishes the most randomised starts on the tuning seeds
-#: 1000-1019, the shipped limit kept on a tie. Searched in wet and gravel RWD (where the LTV-MPC had needed it): wet
-#: RWD finishes 20/20 at 1, 0.9 and 0.8 alike and keeps its 0.9, gravel RWD 15, 17, 17, 19 of 20 at 1, 0.9, 0.8, 0.7.
+#: :mod:`uturn_env.ocp.nmpc` with the cell's ``TUNED_NMPC``) finishes the most randomised starts on tuning seeds, the
+#: shipped limit kept on a tie. Searched in wet and gravel RWD (where the LTV-MPC had needed it), last with the NMPC's
+#: fresh solver per episode on the 60 seeds 1000-1059 (``--tune-headroom --cells 2-rwd,4-rwd --tuning-starts 60``):
+#: wet RWD finishes 60/60 at every limit and keeps its 0.9, gravel RWD 42, 51, 54, 57 of 60 at 1, 0.9, 0.8, 0.7.
 TUNED_HEADROOM: dict[tuple[int, str], float] = {(2, "rwd"): 0.9, (4, "rwd"): 0.7}
 
 REFERENCE_DIR = Path(__file__).resolve().parent / "references"

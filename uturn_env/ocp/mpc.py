@@ -27,7 +27,10 @@ constraints, so du = 0 and the driver reproduces the env optimum.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +55,16 @@ from .tracker import (
 HORIZON = 15
 MARGIN = 0.01
 SLACK_PENALTY = (1e4, 1e6)
+
+
+def quiet_conic(name: str, plugin: str, pattern: dict[str, Any], options: dict[str, Any]) -> Any:
+    """``casadi.conic(name, plugin, pattern, options)`` without the copyright banner that qpOASES prints for every
+    new solver whatever its printLevel (CasADi writes it to Python's ``sys.stdout``; the NMPC makes a solver per
+    episode, so a leaderboard run would print it hundreds of times)."""
+    import casadi as ca
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return ca.conic(name, plugin, pattern, options)
 
 
 @dataclass(frozen=True)
@@ -168,7 +181,7 @@ class MPCTracker:
         elif settings.solver == "osqp":
             options.update(osqp={"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 20000,
                                  "polish": True})
-        self._solver = ca.conic("mpc", settings.solver, pattern, options)
+        self._solver = quiet_conic("mpc", settings.solver, pattern, options)
         self.calls = 0
         self.failures = 0
 

@@ -38,8 +38,6 @@ milliseconds at N = 15 (``eval.tracker`` measures it), well inside the 50 ms con
 
 from __future__ import annotations
 
-import contextlib
-import io
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,7 +49,7 @@ from ..env import UTurnEnv
 from ..episode import axle_offsets, drive_spin, power_cap
 from .env_optimum import EnvOptimum, stage_modes
 from .headroom import tracker_reference
-from .mpc import HORIZON, MARGIN, SLACK_PENALTY
+from .mpc import HORIZON, MARGIN, SLACK_PENALTY, quiet_conic
 from .tracker import (
     TRACKED,
     Linearisation,
@@ -82,9 +80,14 @@ class NMPCSettings:
 NMPC_GRID: tuple[tuple[int, float], ...] = ((15, 1.0), (15, 0.2), (25, 1.0), (25, 0.2))
 
 #: Per cell (tyre, layout): (horizon, speed_weight); a cell not in it uses the defaults of :class:`NMPCSettings`.
-#: Chosen by measurement (``python -m eval.tracker --tune-nmpc``): for each cell the first point of :data:`NMPC_GRID`
-#: with the most finished randomised starts on the tuning seeds 1000-1019.
-TUNED_NMPC: dict[tuple[int, str], tuple[int, float]] = {(2, "awd"): (15, 0.2), (4, "rwd"): (25, 1.0)}
+#: Chosen by measurement: for each cell the first point of :data:`NMPC_GRID` with the most finished randomised
+#: starts on tuning seeds (never the leaderboard's). Searched again after reset() began to make a fresh QP solver per
+#: episode: on the 20 seeds 1000-1019 (``python -m eval.tracker --tune-nmpc``) every cell but wet AWD, wet RWD and
+#: gravel RWD finishes all 20 at the defaults; in those three 20 starts could not tell the points apart (wet AWD
+#: 19/19/20/- of 20, and the leaderboard's 20 starts then disagreed with the pick), so they were searched on the 60
+#: seeds 1000-1059 (``--tune-nmpc --cells 2-awd,2-rwd,4-rwd --tuning-starts 60``): wet AWD 59, 58, 58, 57 of 60 in
+#: the grid's order (the defaults), wet RWD 56 and 60 (speed weight 0.2), gravel RWD 40, 40, 57, 54 (horizon 25).
+TUNED_NMPC: dict[tuple[int, str], tuple[int, float]] = {(2, "rwd"): (15, 0.2), (4, "rwd"): (25, 1.0)}
 
 
 def nmpc_settings(tyre: int, layout: str, point: tuple[int, float] | None = None) -> NMPCSettings:
@@ -94,14 +97,6 @@ def nmpc_settings(tyre: int, layout: str, point: tuple[int, float] | None = None
     if point is None:
         return NMPCSettings()
     return NMPCSettings(horizon=point[0], speed_weight=point[1])
-
-
-def _quietly(make: Any) -> Any:
-    """``make()`` without the copyright banner qpOASES prints for every new solver whatever its printLevel (CasADi
-    writes it to Python's ``sys.stdout``; reset() makes a solver per episode, so a leaderboard run would print it
-    hundreds of times)."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        return make()
 
 
 class NMPCTracker:
@@ -142,7 +137,7 @@ class NMPCTracker:
         # qpOASES hot-starts every QP from the previous one and, once one has failed, refuses the next ones
         # ("unable to perform homotopy"): a failed QP is retried once on a fresh solver, which is kept; reset()
         # starts every episode on a fresh one, so that a run does not depend on the runs driven before it
-        self._new_qp = lambda: _quietly(lambda: ca.conic("nmpc", "qpoases", pattern, options))
+        self._new_qp = lambda: quiet_conic("nmpc", "qpoases", pattern, options)
         self._qp = self._new_qp()
         self._proj_rows = list(TRACKED)
         self._buffers = [np.zeros((1, N_SIM)), np.zeros((1, 2)), np.zeros((1, N_SIM)), np.zeros((1, 27)),
