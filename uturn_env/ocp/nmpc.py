@@ -83,10 +83,11 @@ NMPC_GRID: tuple[tuple[int, float], ...] = ((15, 1.0), (15, 0.2), (25, 1.0), (25
 #: Chosen by measurement: for each cell the first point of :data:`NMPC_GRID` with the most finished randomised
 #: starts on tuning seeds (never the leaderboard's). Searched again after reset() began to make a fresh QP solver per
 #: episode: on the 20 seeds 1000-1019 (``python -m eval.tracker --tune-nmpc``) every cell but wet AWD, wet RWD and
-#: gravel RWD finishes all 20 at the defaults; in those three 20 starts could not tell the points apart (wet AWD
-#: 19/19/20/- of 20, and the leaderboard's 20 starts then disagreed with the pick), so they were searched on the 60
-#: seeds 1000-1059 (``--tune-nmpc --cells 2-awd,2-rwd,4-rwd --tuning-starts 60``): wet AWD 59, 58, 58, 57 of 60 in
-#: the grid's order (the defaults), wet RWD 56 and 60 (speed weight 0.2), gravel RWD 40, 40, 57, 54 (horizon 25).
+#: gravel RWD finishes all 20 at the defaults; in those three 20 starts could not tell the points apart (wet AWD: 19,
+#: 19 and 20 of 20 at the first three points, and the pick then finished 18 of the leaderboard's 20), so they were
+#: searched on the 60 seeds 1000-1059 (``--tune-nmpc --cells 2-awd,2-rwd,4-rwd --tuning-starts 60``): wet AWD 59,
+#: 58, 58, 57 of 60 in the grid's order (the defaults), wet RWD 56 and 60 (speed weight 0.2), gravel RWD 40, 40, 57,
+#: 54 (horizon 25).
 TUNED_NMPC: dict[tuple[int, str], tuple[int, float]] = {(2, "rwd"): (15, 0.2), (4, "rwd"): (25, 1.0)}
 
 
