@@ -230,26 +230,29 @@ def _grid_search(cells: list[tuple[int, str]], points: Any, make: Any, table: di
     return chosen
 
 
-def tune(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[float, ...]]:
-    """For each cell the first point of TUNING_GRID with the most finished starts on TUNING_SEEDS."""
+def tune(cells: list[tuple[int, str]], seeds: tuple[int, ...] = TUNING_SEEDS
+         ) -> dict[tuple[int, str], tuple[float, ...]]:
+    """For each cell the first point of TUNING_GRID with the most finished starts of ``seeds``."""
     return _grid_search(cells, list(itertools.product(*TUNING_GRID)),
                         lambda t, lay, ref, lin, point: make_tracker(t, lay, ref, grid_weights(*point), lin),
-                        TUNED, "TUNED")
+                        TUNED, "TUNED", seeds=seeds)
 
 
-def tune_mpc(cells: list[tuple[int, str]]) -> dict[tuple[int, str], tuple[Any, ...]]:
-    """For each cell the first point of MPC_GRID with the most finished starts on TUNING_SEEDS."""
+def tune_mpc(cells: list[tuple[int, str]], seeds: tuple[int, ...] = TUNING_SEEDS
+             ) -> dict[tuple[int, str], tuple[Any, ...]]:
+    """For each cell the first point of MPC_GRID with the most finished starts of ``seeds``."""
     return _grid_search(cells, MPC_GRID,
                         lambda t, lay, ref, lin, point: make_mpc(t, lay, ref, settings=mpc_settings(t, lay, point),
                                                                  linear=lin),
-                        TUNED_MPC, "TUNED_MPC", verbose=True)
+                        TUNED_MPC, "TUNED_MPC", verbose=True, seeds=seeds)
 
 
 def tune_nmpc(cells: list[tuple[int, str]], seeds: tuple[int, ...] = TUNING_SEEDS
               ) -> dict[tuple[int, str], tuple[int, float]]:
     """For each cell the first point (horizon, speed weight) of NMPC_GRID with the most finished starts of
     ``seeds`` (around the cell's tracker reference)."""
-    in_use = {cell: (nmpc_settings(*cell).horizon, nmpc_settings(*cell).speed_weight) for cell in cells}
+    in_use = {cell: (settings.horizon, settings.speed_weight)
+              for cell in cells for settings in [nmpc_settings(*cell)]}
     return _grid_search(cells, NMPC_GRID,
                         lambda t, lay, ref, lin, point: make_nmpc(t, lay, settings=nmpc_settings(t, lay, point)),
                         in_use, "TUNED_NMPC (or the defaults)", verbose=True, seeds=seeds)
@@ -303,21 +306,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--tune-headroom", action="store_true",
                         help="rerun the search for uturn_env.ocp.headroom.TUNED_HEADROOM and print it")
     parser.add_argument("--tuning-starts", type=int, default=len(TUNING_SEEDS),
-                        help="randomised starts of --tune-nmpc / --tune-headroom: seeds 1000 on (default 20)")
+                        help="randomised starts of the --tune* searches: seeds 1000 on (default 20)")
     parser.add_argument("--make-references", action="store_true",
                         help="solve the headroom references of TUNED_HEADROOM's cells and store them")
     args = parser.parse_args(argv)
     cells = cells_argument(parser, args.cells)
-    if args.tune:
-        print(tune(cells))
-        return
-    if args.tune_mpc:
-        print(tune_mpc(cells))
-        return
     try:
         seeds = tuning_seeds(args.tuning_starts)
     except ValueError as err:
         parser.error(str(err))
+    if args.tune:
+        print(tune(cells, seeds))
+        return
+    if args.tune_mpc:
+        print(tune_mpc(cells, seeds))
+        return
     if args.tune_nmpc:
         print(tune_nmpc(cells, seeds))
         return

@@ -114,7 +114,7 @@ def test_an_episode_does_not_depend_on_the_episodes_driven_before(nmpc):
 
 
 def test_a_new_episode_prints_nothing(nmpc, capfd):
-    """reset() makes a fresh qpOASES solver, which prints its copyright banner on the C stdout whatever its
+    """reset() makes a fresh qpOASES solver, whose copyright banner CasADi prints to sys.stdout whatever its
     printLevel; a leaderboard run resets the driver for every episode, so the banner must not get through."""
     capfd.readouterr()
     nmpc.reset()
