@@ -69,6 +69,14 @@ def test_solver_reproduces_the_shipped_optima_cold_and_warm() -> None:
     assert np.isnan(ocp.load_optimum(4, "awd").solver_cpu_time)  # not saved with a result
 
 
+def test_ipopt_options_reach_both_steps_of_a_warm_solve() -> None:
+    """The caller's IPOPT options hold for the coarse and the final mesh of ``solve_warm``: with no iteration
+    allowed, neither step can converge, so the result is not a success (before, the final mesh ran on the defaults
+    and converged, so options given to ``solve_warm`` or ``solve_all`` silently changed only the coarse step)."""
+    result = ocp.solve_warm(4, "rwd", ocp.load_optimum(4, "awd"), ipopt_options={"max_iter": 0})
+    assert not result.success and result.iterations == 0, (result.status, result.iterations)
+
+
 def test_one_build_serves_every_cell(coarse: ocp.OCPResult) -> None:
     builds = ocp.cache_info()
     # same structure as the fixture: no new build (gravel RWD: ~40 iterations; wet RWD cold needs ~860)

@@ -200,14 +200,17 @@ def solve_warm(tyre: TyreLike, layout: LayoutLike, warm_start: OCPResult, *, coa
     """Solve a cell from another cell's solution: first on the coarse mesh warm-started from it (IPOPT's default
     mu_init), then on the requested mesh from that; ``coarse_mesh=None`` skips the coarse step. Measured on this
     problem: which of the two is cheaper depends on the cell and the guess (see :data:`WARM_FROM`); through the coarse
-    mesh is the default. The returned wall_time is the sum of both solves."""
+    mesh is the default. ``kwargs`` (``ipopt_options`` included) go to both solves, except ``mesh``/``degree``
+    (final only). The returned wall_time is the sum of both solves."""
     final = {k: kwargs.pop(k) for k in ("mesh", "degree") if k in kwargs}
     kwargs.pop("warm_start", None)
     if coarse_mesh is None:
         return solve(tyre, layout, warm_start=warm_start, **final, **kwargs)
-    coarse_options = {"mu_init": 0.1, **(kwargs.pop("ipopt_options", None) or {})}
+    user_options = kwargs.pop("ipopt_options", None)
+    coarse_options = {"mu_init": 0.1, **(user_options or {})}
     coarse = solve(tyre, layout, mesh=coarse_mesh, degree=coarse_degree, warm_start=warm_start,
                    ipopt_options=coarse_options, **kwargs)
+    kwargs["ipopt_options"] = user_options  # the caller's options hold for the final mesh as well
     if not coarse.success:
         coarse = replace(warm_start, wall_time=coarse.wall_time, solver_cpu_time=coarse.solver_cpu_time,
                          function_cpu_time=coarse.function_cpu_time)  # fall back on the neighbour itself
