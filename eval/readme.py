@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from eval.solve_ocp import MESH_SECTION
 from uturn_env.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,7 +50,7 @@ def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
 SOURCES: dict[str, tuple[str, str | None]] = {
     "leaderboard": ("leaderboard.md", "## Summary"), "seeds": ("seeds.md", None), "training": ("training.md", None),
     "shipped": ("shipped.md", None), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
-    "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None),
+    "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None), "table4": ("table4.md", None),
 }
 
 
@@ -58,7 +59,23 @@ def _block(name: str) -> Callable[[Path], str]:
     return lambda results=RESULTS: _section(results / file, heading)
 
 
+def _paragraph(path: Path, heading: str) -> str:
+    """The text between the line ``heading`` of ``path`` and the first table or heading after it (a placeholder when
+    the file is missing)."""
+    if not path.exists():
+        return f"(no results yet: `results/{path.name}` is made by the command above)"
+    lines = path.read_text().splitlines()
+    out: list[str] = []
+    for line in lines[lines.index(heading) + 1:]:
+        if line.startswith(("|", "#")):
+            break
+        out.append(line)
+    return "\n".join(out).strip()
+
+
 BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURCES}
+#: The mesh-convergence result of results/table4.md (``python -m eval.solve_ocp --mesh-check``): its sentences only.
+BLOCKS["mesh"] = lambda results=RESULTS: _paragraph(results / "table4.md", MESH_SECTION)
 
 
 def _pattern(name: str) -> re.Pattern[str]:

@@ -22,3 +22,14 @@ def test_a_changed_results_file_makes_its_block_stale(tmp_path):
         path.write_text(path.read_text().replace(table_row, table_row.replace("|", "| changed", 1), 1))
         assert name in stale_blocks(text, results)
         assert "| changed" in render(text, results)
+
+
+def test_the_mesh_sentence_follows_table4(tmp_path):
+    """The mesh-convergence block is the text of results/table4.md's mesh section, not typed into the README."""
+    results = tmp_path / "results"
+    shutil.copytree(RESULTS, results)
+    path = results / "table4.md"
+    text = README.read_text()
+    path.write_text(path.read_text().replace("Result: ", "Result (changed): ", 1))
+    assert "mesh" in stale_blocks(text, results)
+    assert "Result (changed): " in render(text, results)
