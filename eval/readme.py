@@ -74,6 +74,10 @@ def _paragraph(path: Path, heading: str) -> str:
 
 
 BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURCES}
+#: The env benchmark (``python -m eval.bench_env``), its plain-text report as it is.
+BLOCKS["bench_env"] = lambda results=RESULTS: (
+    f"```\n{(results / 'bench_env.txt').read_text().strip()}\n```" if (results / "bench_env.txt").exists()
+    else "(no results yet: `results/bench_env.txt` is made by the command above)")
 #: The mesh-convergence result of results/table4.md (``python -m eval.solve_ocp --mesh-check``): its sentences only.
 BLOCKS["mesh"] = lambda results=RESULTS: _paragraph(results / "table4.md", MESH_SECTION)
 

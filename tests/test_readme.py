@@ -2,6 +2,8 @@
 
 import shutil
 
+import pytest
+
 from eval.readme import BLOCKS, README, RESULTS, render, stale_blocks
 
 
@@ -24,12 +26,15 @@ def test_a_changed_results_file_makes_its_block_stale(tmp_path):
         assert "| changed" in render(text, results)
 
 
-def test_the_mesh_sentence_follows_table4(tmp_path):
-    """The mesh-convergence block is the text of results/table4.md's mesh section, not typed into the README."""
+@pytest.mark.parametrize("block, file, text", [("mesh", "table4.md", "Result: "),
+                                               ("bench_env", "bench_env.txt", "UTurn-v0 ")])
+def test_a_block_of_text_follows_its_file(tmp_path, block, file, text):
+    """The blocks that are not a table (the mesh-convergence sentences of results/table4.md, the env benchmark's
+    report) are the files' text, not typed into the README."""
     results = tmp_path / "results"
     shutil.copytree(RESULTS, results)
-    path = results / "table4.md"
-    text = README.read_text()
-    path.write_text(path.read_text().replace("Result: ", "Result (changed): ", 1))
-    assert "mesh" in stale_blocks(text, results)
-    assert "Result (changed): " in render(text, results)
+    path = results / file
+    readme = README.read_text()
+    path.write_text(path.read_text().replace(text, f"(changed) {text}", 1))
+    assert block in stale_blocks(readme, results)
+    assert f"(changed) {text}" in render(readme, results)
