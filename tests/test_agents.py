@@ -1,5 +1,6 @@
 """train.py and agents/: a smoke run, resume, bad input, and the shipped drivers."""
 
+import csv
 import json
 import math
 import subprocess
@@ -491,6 +492,27 @@ def test_a_fine_tuning_with_hard_cases_trains_on_them_and_resumes_with_its_list(
     ft.finetune(4, "fwd", tmp_path / "paused", config=ft.ESConfig(**tiny), resume=True, log=lambda _: None)
     with np.load(tmp_path / "paused" / ft.CHECKPOINT) as state:
         assert np.array_equal(state["theta"], whole) and np.array_equal(state["hard"], hard)
+
+
+def test_a_finished_fine_tuning_given_a_larger_budget_goes_on_as_one_run_of_that_budget(tmp_path):
+    """``--resume`` with more ES iterations than a finished run had (a budget that is a multiple of eval_every)
+    continues it to exactly the weights, hard list and evaluations of one run made with the larger budget."""
+    import agents.finetune as ft
+
+    tiny = dict(population=4, starts=2, plain_iterations=2, eval_every=2, eval_starts=1, model_pool=2,
+                mine_starts=1, hard_list=2, hard_cases=1, eval_corners=False)
+    ft.finetune(4, "fwd", tmp_path / "whole", config=ft.ESConfig(iterations=6, **tiny), log=lambda _: None)
+    ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=4, **tiny), log=lambda _: None)
+    ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=6, **tiny), resume=True,
+                log=lambda _: None)
+
+    def evaluations(folder):
+        return [(r["iteration"], r["time"], r["es_cost"]) for r in csv.DictReader((folder / "es.csv").open())]
+
+    with np.load(tmp_path / "whole" / ft.CHECKPOINT) as whole, np.load(tmp_path / "short" / ft.CHECKPOINT) as short:
+        assert int(short["iteration"]) == 6
+        assert np.array_equal(short["theta"], whole["theta"]) and np.array_equal(short["hard"], whole["hard"])
+    assert evaluations(tmp_path / "short") == evaluations(tmp_path / "whole")
 
 
 def test_an_evaluation_that_cannot_beat_the_kept_actor_skips_the_other_runs(monkeypatch):
