@@ -221,7 +221,7 @@ class ESConfig:
     validation ones; README findings: with 2 of the 5 envelope starts from the list, the fast iterates finish
     their validation cases again)."""
 
-    iterations: int = 2500
+    iterations: int = 4000
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -299,6 +299,13 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
                                  "hard_cases": 0, "hard_list": 16, "mine_starts": 2}
+
+#: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver
+#: recorded with such a value was made by the command of its day (tests/test_agents.py marks it so); a finished
+#: run resumed with today's larger ``iterations`` goes on exactly as one run of that budget (tested), so it is
+#: made again by ``--resume`` alone. 2500 -> 4000 ES iterations: every one-command run still improved at 2500
+#: (its kept actor from the last 250 iterations), and the extra 1500 keep the heaviest cell under 60 CPU-minutes.
+EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999

@@ -232,7 +232,7 @@ MADE_BEFORE_THE_SETTINGS_RECORD = "made before meta.json recorded the run's sett
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
 def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
-    from agents.finetune import LATER_OPTIONS, ESConfig
+    from agents.finetune import EARLIER_DEFAULTS, LATER_OPTIONS, ESConfig
 
     meta = _meta(tyre, layout)
     if "settings" not in meta:
@@ -243,8 +243,9 @@ def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
     assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))
     assert recorded.keys() == today.keys()
     changed = sorted(k for k in today if recorded[k] != today[k])
-    # the only differences allowed: options whose default changed after the record, at their earlier value
-    assert all(k in LATER_OPTIONS and recorded[k] == LATER_OPTIONS[k] for k in changed), changed
+    # the only differences allowed: options added or whose default changed after the record, at their earlier value
+    assert all((k in LATER_OPTIONS and recorded[k] == LATER_OPTIONS[k]) or recorded[k] in EARLIER_DEFAULTS.get(k, ())
+               for k in changed), changed
     if changed:
         pytest.xfail(f"made before today's defaults of {', '.join(changed)}")
 
