@@ -215,6 +215,7 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
                  command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es), selection=asdict(selection))
     write_atomic(run_dir / STATE, json.dumps(state, indent=2))
     seeds = selection.seeds(sac.seed)
+    earlier = state.get("candidates") or {}
     screened = {}
     for seed in seeds:
         folder = run_dir / candidate_name(seed)
@@ -223,7 +224,7 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, resume=folder.exists() and any(
             folder.iterdir()), progress=progress, log=log, command=_candidate_command(sac, es, seed),
             stop_es_at=selection.screen_iterations)
-        screened[folder.name] = screen(folder, selection)
+        screened[folder.name] = _with_earlier_counts(screen(folder, selection), earlier.get(folder.name))
     kept = min(screened, key=lambda name: _screen_key(screened[name]))
     state["candidates"], state["kept"] = screened, kept
     write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
@@ -241,6 +242,16 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         "sac": inner["stages"]["sac"], "es": inner["stages"]["es"]}
     _write_driver(run_dir, state, replace(sac, seed=seed), run_dir / kept)
     return state
+
+
+def _with_earlier_counts(screened: dict[str, Any], before: dict[str, Any] | None) -> dict[str, Any]:
+    """A candidate's screen, keeping the env steps and episodes to the screen recorded when it was paused there: a
+    run resumed after its kept candidate ran past the screen can no longer count them (:func:`screen`)."""
+    if before and before.get("seed") == screened["seed"]:
+        for key in ("env_steps", "episodes"):
+            if screened[key] is None and before.get(key) is not None:
+                screened[key] = before[key]
+    return screened
 
 
 def candidate_name(seed: int) -> str:

@@ -279,6 +279,9 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
                   *TINY_ES, *TINY_SCREEN)
     assert again.returncode == 0 and "already at the screen" in again.stdout, again.stdout[-3000:]
     assert "stage es: already done" in again.stdout
+    # resuming the finished run keeps what it recorded of each candidate at the screen (the kept one ran past it)
+    assert json.loads((out / "pipeline.json").read_text())["candidates"] == state["candidates"]
+    assert state["candidates"][kept]["env_steps"] is not None
 
 
 def test_export_ships_the_kept_candidate(two_candidates, tmp_path):
