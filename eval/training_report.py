@@ -122,15 +122,17 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "the nominal start on the cars with 5 % less / more grip, against that car's own optimum (a driver "
              "that follows the grip keeps about its nominal gap there). Envelope draw: runs finished of a fresh "
              "draw from the whole robustness envelope, none of them in the robustness set or the training "
-             "(`results/envelope_draw.json`, `python -m eval.envelope_draw`).", "",
-             "| cell | made by | nominal gap [%] | CPU-min | random starts | robustness set | envelope draw | "
-             "grip price [%] | gap on D x 0.95 / 1.05 [%] |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "(`results/envelope_draw.json`, `python -m eval.envelope_draw`). ES iterations: the run's ES budget "
+             "(today's default: `agents.finetune.ESConfig.iterations`).", "",
+             "| cell | made by | ES iterations | nominal gap [%] | CPU-min | random starts | robustness set | "
+             "envelope draw | grip price [%] | gap on D x 0.95 / 1.05 [%] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for tyre, layout in CELLS:
         meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
         made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
+        iterations = (meta.get("stages", {}).get("es") or {}).get("iterations") or "-"
         row = rows.get((tyre, layout))
         gap = row["gap_ocp_pct"] if row and row["termination"] == "finished" else None
         random = f"{round(20 * row['random_finish_rate'])}/20" if row else "-"
@@ -142,8 +144,8 @@ def shipped(out: Path, results: Path | None = None) -> str:
         price = grip.get((tyre, layout), {}).get("scaled", {}).get("0.95", {}).get("gap_pct")
         runs = (grip.get((tyre, layout), {}).get("driver") or {}).get("runs", {})
         scaled = " / ".join(_scaled_gap(runs.get(k)) for k in ("0.95", "1.05")) if runs else "-"
-        lines.append(f"| {tyre}-{layout} | {made} | {'-' if gap is None else f'{gap:+.2f}'} | {cpu} | {random} | "
-                     f"{robust} | {drawn} | {'-' if price is None else f'{price:+.2f}'} | {scaled} |")
+        lines.append(f"| {tyre}-{layout} | {made} | {iterations} | {'-' if gap is None else f'{gap:+.2f}'} | {cpu} | "
+                     f"{random} | {robust} | {drawn} | {'-' if price is None else f'{price:+.2f}'} | {scaled} |")
     text = "\n".join(lines) + "\n"
     write_atomic(out / "shipped.md", text)
     return text

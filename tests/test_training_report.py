@@ -30,7 +30,7 @@ def test_shipped_table_reads_the_leaderboard_the_grip_and_the_meta(tmp_path):
     made = f"`{meta['command']}`" if meta.get("from_scratch") else "hand-made chain (legacy)"
     if "selection" not in meta:  # made by the one command before it screened candidates: said so
         made += " (one candidate, before the screen)"
-    assert line.startswith(f"| 3-fwd | {made} | +1.23 |"), line
+    assert line.startswith(f"| 3-fwd | {made} | {meta['stages']['es']['iterations']} | +1.23 |"), line
     assert line.endswith("| 19/20 | 45/50 | 197/200 | +1.43 | +2.50 / DNF (off_road) |"), line
     assert "| 1-awd |" in text and (tmp_path / "shipped.md").read_text() == text
     # a cell without leaderboard or grip results says so instead of inventing a number, and a draw measured on
