@@ -6,9 +6,11 @@
 
 Each (cell, seed) is one Ray task of one CPU running exactly ``python train.py --tyre T --layout L --seed S``
 (in-process, ``agents.cli.main``) into ``<runs>/tyre<T>_<layout>[_seed<S>]`` (``--train-args`` appends options,
-e.g. a smaller budget for a quick look). A finished (cell, seed) is not redone and an interrupted one resumes
-from its checkpoints, so re-running the same command completes a sweep. Every node of a cluster needs the package
-installed (``pip install ".[train,sweep]"``) and the runs folder on a shared path.
+e.g. a smaller budget for a quick look). A finished (cell, seed) is not redone, one finished with a smaller budget
+than the command's (an earlier default) goes on to it, and an interrupted one resumes from its checkpoints, so
+re-running the same command completes a sweep; a row's robustness set is measured again when its driver changed.
+Every node of a cluster needs the package installed (``pip install ".[train,sweep]"``) and the runs folder on a
+shared path.
 
 Per finished run: the nominal gap to the optimum, whether the nominal run finished, the finish rate on the
 robustness set (:func:`uturn_env.robustness.robustness_set`), CPU and wall seconds. Writes ``<out>/seeds.json``
@@ -30,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from agents.pipeline import DRIVER, STATE, kept_folder, run_name
+from eval.envelope_draw import weights_digest
 from eval.leaderboard import RESULTS, parse_cells
 from uturn_env.files import write_atomic
 
@@ -64,16 +67,15 @@ def run_one(tyre: int, layout: str, seed: int, runs: str, train_args: Sequence[s
     from agents.cli import main
 
     run_dir = Path(runs) / run_name(tyre, layout, seed)
-    state_file = run_dir / STATE
-    state = json.loads(state_file.read_text()) if state_file.exists() else {}
-    if "driver" not in state:
-        argv = ["--tyre", str(tyre), "--layout", layout, "--seed", str(seed), "--out", str(run_dir),
-                "--no-progress", *train_args]
-        if run_dir.exists() and any(run_dir.iterdir()):
-            argv.append("--resume")
-        code = main(argv)
-        if code:
-            raise RuntimeError(f"train.py {' '.join(argv)} exited with status {code}")
+    # always through the pipeline: a finished run says so at once, and one finished with a smaller budget than the
+    # command's today (e.g. the ES iterations of an earlier default) goes on to it (agents.pipeline)
+    argv = ["--tyre", str(tyre), "--layout", layout, "--seed", str(seed), "--out", str(run_dir), "--no-progress",
+            *train_args]
+    if run_dir.exists() and any(run_dir.iterdir()):
+        argv.append("--resume")
+    code = main(argv)
+    if code:
+        raise RuntimeError(f"train.py {' '.join(argv)} exited with status {code}")
     return row_of(run_dir)
 
 
@@ -86,14 +88,14 @@ def row_of(run_dir: Path) -> dict[str, Any]:
     meta = state["driver"]
     # a run of candidates drives its kept candidate's weights: one cache for both rows (run and single)
     cached = kept_folder(run_dir, state) / "robustness.json"
-    if cached.exists():
-        robust = json.loads(cached.read_text())
-    else:
+    weights = weights_digest(run_dir / DRIVER)  # a run resumed to a larger budget can keep another actor
+    robust = json.loads(cached.read_text()) if cached.exists() else {}
+    if robust.get("weights") != weights:
         from eval.leaderboard import robustness_runs
 
         driver = SACDriver(run_dir / DRIVER)
         episodes = robustness_runs(driver, int(state["tyre"]), str(state["layout"]), robustness_set())
-        robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes)}
+        robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes), "weights": weights}
         write_atomic(cached, json.dumps(robust))
     result = meta["result"]
     gap = result.get("gap_percent")

@@ -12,6 +12,7 @@ import pytest
 
 from agents.cli import parse
 from agents.pipeline import kept_folder, run_name
+from eval.envelope_draw import weights_digest
 from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,10 +53,13 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     a, b = (np.load(kept_folder(Path(r["run"]), json.loads((Path(r["run"]) / "pipeline.json").read_text()))
                     / "es" / "es_state.npz")["theta"] for r in rows)
     assert not np.array_equal(a, b)
-    stamp = (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns
+    history = {r["run"]: (kept_folder(Path(r["run"]), json.loads((Path(r["run"]) / "pipeline.json").read_text()))
+                          / "es" / "es.csv").read_bytes() for r in rows}
     again = sweep(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert (tmp_path / "runs" / "tyre2_fwd" / "pipeline.json").stat().st_mtime_ns == stamp  # not redone
+    for r in rows:  # not redone: the pipeline says so, no ES iteration added
+        state = json.loads((Path(r["run"]) / "pipeline.json").read_text())
+        assert (kept_folder(Path(r["run"]), state) / "es" / "es.csv").read_bytes() == history[r["run"]]
     assert json.loads((tmp_path / "results" / "seeds.json").read_text()) == rows
     table = (tmp_path / "results" / "seeds.md").read_text()
     kept = next(c for c in rows[0]["candidates"] if c["kept"])["seed"]
@@ -68,6 +72,18 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert all(" --candidates 1 " in r["command"] for r in singles)
     seeds_text = ", ".join(str(s) for s in sorted(r["seed"] for r in singles))
     assert "## Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
+    # a larger ES budget (as a changed default would give): the finished runs go on to it and their rows,
+    # robustness set included, are measured on the driver they keep then
+    larger = subprocess.run([sys.executable, "-m", "eval.sweep", "--cells", "2-fwd", "--seeds", "0,1",
+                             "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "results"),
+                             "--train-args", TINY.replace("--es-iterations 2", "--es-iterations 4")],
+                            cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert larger.returncode == 0, larger.stderr[-3000:]
+    for r in json.loads((tmp_path / "results" / "seeds.json").read_text()):
+        state = json.loads((Path(r["run"]) / "pipeline.json").read_text())
+        assert state["driver"]["stages"]["es"]["iterations"] == 4
+        cache = json.loads((kept_folder(Path(r["run"]), state) / "robustness.json").read_text())
+        assert cache["weights"] == weights_digest(Path(r["run"]) / "driver")
 
 
 def meta_seed(row):
