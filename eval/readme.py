@@ -21,11 +21,15 @@ README = ROOT / "README.md"
 RESULTS = ROOT / "results"
 
 
+def _missing(path: Path) -> str:
+    return f"(no results yet: `results/{path.name}` is made by the command above)"
+
+
 def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
     """From the first table of ``path`` (after the line ``heading`` if given): ``tables`` tables and the text
     between and after them, up to the next table or heading; a placeholder when the file is missing."""
     if not path.exists():
-        return f"(no results yet: `results/{path.name}` is made by the command above)"
+        return _missing(path)
     lines = path.read_text().splitlines()
     if heading is not None:
         lines = lines[lines.index(heading) + 1:]
@@ -63,7 +67,7 @@ def _paragraph(path: Path, heading: str) -> str:
     """The text between the line ``heading`` of ``path`` and the first table or heading after it (a placeholder when
     the file is missing)."""
     if not path.exists():
-        return f"(no results yet: `results/{path.name}` is made by the command above)"
+        return _missing(path)
     lines = path.read_text().splitlines()
     out: list[str] = []
     for line in lines[lines.index(heading) + 1:]:
@@ -77,7 +81,7 @@ BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURC
 #: The env benchmark (``python -m eval.bench_env``), its plain-text report as it is.
 BLOCKS["bench_env"] = lambda results=RESULTS: (
     f"```\n{(results / 'bench_env.txt').read_text().strip()}\n```" if (results / "bench_env.txt").exists()
-    else "(no results yet: `results/bench_env.txt` is made by the command above)")
+    else _missing(results / "bench_env.txt"))
 #: The mesh-convergence result of results/table4.md (``python -m eval.solve_ocp --mesh-check``): its sentences only.
 BLOCKS["mesh"] = lambda results=RESULTS: _paragraph(results / "table4.md", MESH_SECTION)
 

@@ -22,10 +22,10 @@ TINY = ("--timesteps 300 --max-timesteps 300 --learning-starts 100 --eval-freq 3
         f"--es-starts 2 {SCREEN}")
 
 
-def sweep(tmp_path, *extra):
+def sweep(tmp_path, *extra, train_args=TINY):
     return subprocess.run([sys.executable, "-m", "eval.sweep", "--cells", "2-fwd", "--seeds", "0,1",
                            "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "results"),
-                           "--train-args", TINY, *extra], cwd=ROOT, capture_output=True, text=True, timeout=900)
+                           "--train-args", train_args, *extra], cwd=ROOT, capture_output=True, text=True, timeout=900)
 
 
 def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
@@ -74,10 +74,7 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert "## Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
     # a larger ES budget (as a changed default would give): the finished runs go on to it and their rows,
     # robustness set included, are measured on the driver they keep then
-    larger = subprocess.run([sys.executable, "-m", "eval.sweep", "--cells", "2-fwd", "--seeds", "0,1",
-                             "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "results"),
-                             "--train-args", TINY.replace("--es-iterations 2", "--es-iterations 4")],
-                            cwd=ROOT, capture_output=True, text=True, timeout=900)
+    larger = sweep(tmp_path, train_args=TINY.replace("--es-iterations 2", "--es-iterations 4"))
     assert larger.returncode == 0, larger.stderr[-3000:]
     for r in json.loads((tmp_path / "results" / "seeds.json").read_text()):
         state = json.loads((Path(r["run"]) / "pipeline.json").read_text())
