@@ -39,7 +39,7 @@ from uturn_env.files import write_atomic
 RUNS = Path("runs")
 SINGLES = f"*/seed*/{STATE}"  # the candidates of the runs (agents.pipeline.Selection), each a single run
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
-              "command", "run", "candidates")
+              "es_iterations", "command", "run", "candidates")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -103,8 +103,22 @@ def row_of(run_dir: Path) -> dict[str, Any]:
     return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
             "gap_pct": float(gap) if finished and gap is not None else math.nan, "finished": finished,
             "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
-            "wall_seconds": meta["wall_seconds"], "command": meta["command"], "run": str(run_dir),
+            "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta), "command": meta["command"],
+            "run": str(run_dir),
             "candidates": candidate_rows(run_dir, state)}
+
+
+def es_budget(meta: dict[str, Any]) -> int | None:
+    """The ES iterations a run was made with (its driver's ``meta.json``; None if it records none), so that a
+    table of runs made before and after a change of the default says which is which."""
+    budget = (meta.get("stages", {}).get("es") or {}).get("iterations")
+    return None if budget is None else int(budget)
+
+
+def _budgets(rows: Sequence[dict[str, Any]]) -> str:
+    """The distinct ES budgets of ``rows``, e.g. ``4000`` or ``2500, 4000`` (``-`` where a run records none)."""
+    budgets = sorted({r.get("es_iterations") for r in rows}, key=lambda b: (b is None, b or 0))
+    return ", ".join("-" if b is None else str(b) for b in budgets)
 
 
 def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]:
@@ -231,7 +245,8 @@ def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]
              "sweep or run directly). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
              "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
              "the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): worse than "
-             "every finished run, never dropped.", "",
+             "every finished run, never dropped. ES iterations: the ES budget the runs were made with (their "
+             "drivers' `meta.json`; today's default: `agents.finetune.ESConfig.iterations`).", "",
              *_summary(rows), *_run_table(rows)]
     if singles:
         lines += ["", "## Single candidates over seeds", "",
@@ -242,8 +257,9 @@ def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]
 
 
 def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
-    lines = ["| cell | seeds | median gap [%] | min / max [%] | 95 % CI [%] | robustness set | CPU-min (median) |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| cell | seeds | ES iterations | median gap [%] | min / max [%] | 95 % CI [%] | robustness set "
+             "| CPU-min (median) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     cells = sorted({(r["tyre"], r["layout"]) for r in rows})
     for tyre, layout in cells:
         mine = [r for r in rows if (r["tyre"], r["layout"]) == (tyre, layout)]
@@ -252,8 +268,8 @@ def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
         robust = f"{100 * np.mean([r['robust_finish_rate'] for r in mine]):.0f} %"
         cpu = f"{np.median([r['cpu_seconds'] for r in mine]) / 60:.1f}"
         lo, hi = bootstrap_ci(gaps)
-        lines.append(f"| {tyre}-{layout} | {seeds} | {_gap(float(np.median(gaps)))} | {_gap(min(gaps))} / "
-                     f"{_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
+        lines.append(f"| {tyre}-{layout} | {seeds} | {_budgets(mine)} | {_gap(float(np.median(gaps)))} | "
+                     f"{_gap(min(gaps))} / {_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
     counts = {cell: sum((r["tyre"], r["layout"]) == cell for r in rows) for cell in cells}
     lines += _iqm_line("Across cells", rows)
     most = max(counts.values(), default=0)
@@ -287,12 +303,13 @@ def _run_table(rows: Sequence[dict[str, Any]]) -> list[str]:
                   "the screen, `agents.pipeline.Selection`), the kept one in bold, and in brackets the gap of a "
                   "candidate's own driver where it ran to the end (the kept one; another only where it had been run "
                   "to the end on its own before).", "",
-              "| cell | seed | gap [%] | robustness set | CPU-min | wall-min | candidates: screen [s] (gap [%]) "
-              "| run |",
-              "|---|---:|---:|---:|---:|---:|---|---|"]
+              "| cell | seed | ES iterations | gap [%] | robustness set | CPU-min | wall-min | candidates: screen [s] "
+              "(gap [%]) | run |",
+              "|---|---:|---:|---:|---:|---:|---:|---|---|"]
     for r in rows:
         gap = f"{r['gap_pct']:+.2f}" if math.isfinite(r["gap_pct"]) else "DNF"
-        lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {gap} | {100 * r['robust_finish_rate']:.0f} % | "
+        lines.append(f"| {r['tyre']}-{r['layout']} | {r['seed']} | {_budgets([r])} | {gap} | "
+                     f"{100 * r['robust_finish_rate']:.0f} % | "
                      f"{r['cpu_seconds'] / 60:.1f} | {r['wall_seconds'] / 60:.1f} | "
                      f"{_candidates_text(r.get('candidates') or [])} | {r['run']} |")
     return lines

@@ -63,7 +63,8 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert json.loads((tmp_path / "results" / "seeds.json").read_text()) == rows
     table = (tmp_path / "results" / "seeds.md").read_text()
     kept = next(c for c in rows[0]["candidates"] if c["kept"])["seed"]
-    assert "| 2-fwd | 0, 1 |" in table and f"**seed {kept}: " in table  # the kept candidate in bold
+    assert "| 2-fwd | 0, 1 | 2 |" in table and f"**seed {kept}: " in table  # the kept candidate in bold
+    assert [r["es_iterations"] for r in rows] == [2, 2]  # the ES budget the runs were made with (meta.json)
     # the single runs inside: here the kept candidates (the others stopped at the screen)
     from eval.sweep import SINGLES, collect
 
@@ -78,7 +79,7 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert larger.returncode == 0, larger.stderr[-3000:]
     for r in json.loads((tmp_path / "results" / "seeds.json").read_text()):
         state = json.loads((Path(r["run"]) / "pipeline.json").read_text())
-        assert state["driver"]["stages"]["es"]["iterations"] == 4
+        assert state["driver"]["stages"]["es"]["iterations"] == 4 and r["es_iterations"] == 4
         cache = json.loads((kept_folder(Path(r["run"]), state) / "robustness.json").read_text())
         assert cache["weights"] == weights_digest(Path(r["run"]) / "driver")
 
@@ -114,10 +115,12 @@ def test_bootstrap_and_iqm_against_closed_forms():
     assert iqm_with_ci(rows, reps=200) == (point, low, high)
     assert np.random.random() == expected
     dnf = [{**rows[0], "gap_pct": math.nan, "finished": False}]  # a cell whose only run did not finish
-    assert "| 1-awd | 0 | DNF |" in to_markdown(dnf)
+    assert "| 1-awd | 0 | - | DNF |" in to_markdown(dnf)  # a row without a recorded ES budget: '-'
     # a run that did not finish is the worst run of its cell, not dropped: median of (1, 3, DNF) is 3, not 2
-    cell = [{**rows[0], "seed": k, "gap_pct": v} for k, v in enumerate((1.0, 3.0, math.nan))]
-    assert "| 1-awd | 0, 1, 2 | +3.00 | +1.00 / DNF |" in to_markdown(cell)
+    cell = [{**rows[0], "seed": k, "gap_pct": v, "es_iterations": b}
+            for k, (v, b) in enumerate(((1.0, 4000), (3.0, 2500), (math.nan, 4000)))]
+    assert "| 1-awd | 0, 1, 2 | 2500, 4000 | +3.00 | +1.00 / DNF |" in to_markdown(cell)  # which budgets are mixed
+    assert "| 1-awd | 1 | 2500 | +3.00 |" in to_markdown(cell)  # and each run's own
     # and it stays in the IQM: 1..8 with the 8 not finished has the same middle half -> 4.5 (dropping it: 3.5)
     failed = [{**r, "gap_pct": math.nan} if r["gap_pct"] == 8.0 else r for r in rows]
     assert iqm_with_ci(failed, reps=200)[0] == pytest.approx(4.5)
