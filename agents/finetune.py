@@ -4,7 +4,7 @@
     python train.py --tyre 1 --layout awd --stage es --from agents/models/tyre1_awd   # fine-tune a given driver
 
 Why: SAC's critics learn the value of the stochastic policy through a function approximator; the kept actors
-settle 10-15 % above the optimum and keep 1.4-2.3 m away from every road edge (the optimum uses the full width).
+settle tens of per cent above the optimum (``results/training.md``, "after SAC").
 Here the deterministic actor is improved directly on what the benchmark scores, with no critic in between:
 antithetic evolution strategies (Salimans et al., 2017) over all actor weights, fitness = mean cost over a batch
 of starts (fresh every iteration, the same for the whole population; for the robust drivers drawn with model
