@@ -4,10 +4,11 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
 
 1. ``sac/``: SAC (stable-baselines3) from random weights on the batched env (:func:`agents.training.train`,
    hyperparameters in ``agents/sac.toml``). It learns to drive the U-turn at all; its actors settle tens of per
-   cent above the optimum (``results/training.md``, "after SAC"). Its best evaluated actor is the SAC-stage driver (variant ``sac``). ES cannot start from an actor
-   that never finishes (every candidate crashes, the fitness barely ranks them), so while the kept actor does not
-   finish every evaluation run at the end of the budget (``timesteps``), SAC trains on, ``extend_steps`` at a time,
-   up to ``max_timesteps`` (twice ``timesteps`` by default). Measured: dirt RWD seed 2 had not finished once after
+   cent above the optimum (``results/training.md``, "after SAC"). Its best evaluated actor is the SAC-stage
+   driver (variant ``sac``). ES cannot start from an actor that never finishes (every candidate crashes, the
+   fitness barely ranks them), so while the kept actor does not finish every evaluation run at the end of the
+   budget (``timesteps``), SAC trains on, ``extend_steps`` at a time, up to ``max_timesteps`` (twice ``timesteps``
+   by default). Measured: dirt RWD seed 2 had not finished once after
    80k steps, and its ES then stayed at 0 % finished.
 2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
    fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
