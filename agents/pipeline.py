@@ -19,14 +19,14 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
 steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.
 A killed run continues with ``--resume`` at the stage and checkpoint it reached; a finished one says so.
 
-**Candidates** (:class:`Selection`): the same recipe lands far apart from seed to seed (``results/seeds.md``: a
-gap spread of several points in a cell, and a seed whose SAC actor never finishes), and how a seed will end shows
-early. So by default the command trains ``candidates`` runs of the two stages above, each in its own sub-folder
-``seed<k>/`` of the run folder with seeds ``k = candidates * seed + i``, pauses each after ``screen_iterations`` ES
-iterations, keeps the one whose nominal time was lowest over its last evaluations before that point (the screen,
-:func:`screen`), and finishes only that one's ES stage. The driver, ``meta.json`` and the shipped SAC actor are the
-kept candidate's; the CPU time of the others up to the screen is the ``screen`` stage of the budget.
-``--candidates 1`` runs one candidate with the run seed itself, in the run folder (the layout above).
+**Candidates** (:class:`Selection`): the same recipe lands far apart from seed to seed (``results/seeds.md``: a gap
+spread of several points in a cell; in an earlier recipe a seed whose SAC actor never finished), and how a seed will
+end shows early. So by default the command trains ``candidates`` runs of the two stages above, each in its own
+sub-folder ``seed<k>/`` of the run folder with seeds ``k = candidates * seed + i``, pauses each after
+``screen_iterations`` ES iterations, keeps the one whose nominal time was lowest over its last evaluations before
+that point (the screen, :func:`screen`), and finishes only that one's ES stage. The driver, ``meta.json`` and the
+shipped SAC actor are the kept candidate's; the CPU time of the others up to the screen is the ``screen`` stage of
+the budget. ``--candidates 1`` runs one candidate with the run seed itself, in the run folder (the layout above).
 """
 
 from __future__ import annotations
