@@ -276,6 +276,13 @@ def _screen_key(screened: dict[str, Any]) -> tuple[float, float, int]:
             screened["seed"])
 
 
+def es_budget(meta: dict[str, Any]) -> int | None:
+    """The ES iterations a run was made with (its driver's ``meta.json``; None if it records none), so that a
+    table of runs made before and after a change of the default says which is which."""
+    budget = (meta.get("stages", {}).get("es") or {}).get("iterations")
+    return None if budget is None else int(budget)
+
+
 def kept_folder(run_dir: Path, state: dict[str, Any]) -> Path:
     """The folder whose ``sac/`` and ``es/`` made the run's driver: the kept candidate's, or the run's own."""
     return Path(run_dir) / state["kept"] if state.get("kept") else Path(run_dir)

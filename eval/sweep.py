@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.pipeline import DRIVER, STATE, kept_folder, run_name
+from agents.pipeline import DRIVER, STATE, es_budget, kept_folder, run_name
 from eval.envelope_draw import weights_digest
 from eval.leaderboard import RESULTS, parse_cells
 from uturn_env.files import write_atomic
@@ -106,13 +106,6 @@ def row_of(run_dir: Path) -> dict[str, Any]:
             "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta), "command": meta["command"],
             "run": str(run_dir),
             "candidates": candidate_rows(run_dir, state)}
-
-
-def es_budget(meta: dict[str, Any]) -> int | None:
-    """The ES iterations a run was made with (its driver's ``meta.json``; None if it records none), so that a
-    table of runs made before and after a change of the default says which is which."""
-    budget = (meta.get("stages", {}).get("es") or {}).get("iterations")
-    return None if budget is None else int(budget)
 
 
 def _budgets(rows: Sequence[dict[str, Any]]) -> str:

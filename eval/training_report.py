@@ -20,7 +20,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agents.pipeline import STATE, kept_folder
+from agents.pipeline import STATE, es_budget, kept_folder
 from eval.envelope_draw import weights_digest
 from uturn_env.files import write_atomic
 
@@ -132,7 +132,7 @@ def shipped(out: Path, results: Path | None = None) -> str:
         made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
-        iterations = (meta.get("stages", {}).get("es") or {}).get("iterations") or "-"
+        iterations = es_budget(meta) or "-"
         row = rows.get((tyre, layout))
         gap = row["gap_ocp_pct"] if row and row["termination"] == "finished" else None
         random = f"{round(20 * row['random_finish_rate'])}/20" if row else "-"
