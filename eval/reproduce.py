@@ -1,0 +1,130 @@
+"""Does a run of the one command reproduce the shipped driver of its cell?
+
+    python train.py --tyre 4 --layout awd              # e.g. on a fresh clone: writes runs/tyre4_awd
+    python -m eval.reproduce runs/tyre4_awd            # against agents/models/sac-es/tyre4_awd, results/seeds.json
+
+Compares a finished run's driver (``<run>/driver``: its ``meta.json`` and weights) with the shipped default driver
+of the same cell: the command, the weights (sha256 of ``policy.pt``: the same bytes are the same driver), the
+nominal gap to the optimum (as the pipeline's own evaluation recorded it, the leaderboard's nominal run), the CPU
+time and the package versions. Training is deterministic for one set of package versions (README), so a run with
+the shipped versions and seed should give the shipped weights; with other versions it is another draw from the
+seed spread. The verdict, also the exit status:
+
+- 0 ``identical``: the same weights as the shipped driver;
+- 0 ``within the seed spread``: other weights, and the nominal gap lies inside [min, max] of the cell's finished
+  seeds in the seed table (``results/seeds.json``, the rows of the run's ES budget);
+- 1 ``outside the seed spread``: other weights and a gap outside it, or a nominal run that did not finish;
+- 2 ``no seed spread``: other weights, and the seed table has no finished row of the cell at that budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import agents
+from agents.pipeline import DRIVER, es_budget
+from eval.envelope_draw import weights_digest
+from eval.leaderboard import RESULTS
+
+VERDICTS = {"identical": 0, "within the seed spread": 0, "outside the seed spread": 1, "no seed spread": 2}
+
+
+def _meta(folder: Path) -> dict[str, Any]:
+    path = Path(folder) / "meta.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no driver meta.json at {path}: is {Path(folder).parent} a finished run of "
+                                "`python train.py`?")
+    return json.loads(path.read_text())
+
+
+def _gap(meta: dict[str, Any]) -> float | None:
+    result = meta.get("result") or {}
+    gap = result.get("gap_percent")
+    return float(gap) if result.get("termination") == "finished" and gap is not None else None
+
+
+def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The comparison of the driver folder ``run_driver`` with the shipped driver folder ``shipped``; ``seed_rows``
+    are seed-table rows (``eval.sweep``), of which those of the run's cell and ES budget give the spread."""
+    run, ship = _meta(run_driver), _meta(shipped)
+    tyre, layout = int(run["settings"]["sac"]["tyre"]), str(run["settings"]["sac"]["layout"])
+    budget = es_budget(run)
+    spread = sorted(float(r["gap_pct"]) for r in seed_rows
+                    if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("finished")
+                    and r.get("es_iterations") == budget)
+    gap = _gap(run)
+    same = weights_digest(run_driver) == weights_digest(shipped)
+    if same:
+        verdict = "identical"
+    elif not spread:
+        verdict = "no seed spread"
+    elif gap is not None and spread[0] <= gap <= spread[-1]:
+        verdict = "within the seed spread"
+    else:
+        verdict = "outside the seed spread"
+    shipped_packages = ship.get("packages")  # None: a driver made before meta.json recorded them
+    packages = {name: (version, (shipped_packages or {}).get(name))
+                for name, version in (run.get("packages") or {}).items()}
+    return {"tyre": tyre, "layout": layout, "verdict": verdict, "same_weights": same, "gap_pct": gap,
+            "shipped_gap_pct": _gap(ship), "spread": [spread[0], spread[-1]] if spread else None,
+            "spread_runs": len(spread), "es_iterations": budget, "shipped_es_iterations": es_budget(ship),
+            "command": run.get("command"), "shipped_command": ship.get("command"),
+            "cpu_seconds": run.get("cpu_seconds"), "shipped_cpu_seconds": ship.get("cpu_seconds"),
+            "git_commit": run.get("git_commit"), "shipped_git_commit": ship.get("git_commit"),
+            "shipped_packages_recorded": shipped_packages is not None,
+            "other_packages": {k: v for k, v in packages.items() if v[0] != v[1]} if shipped_packages else {}}
+
+
+def _pct(value: float | None) -> str:
+    return "DNF" if value is None else f"{value:+.2f} %"
+
+
+def _minutes(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{seconds / 60:.1f} CPU-min"
+
+
+def report(c: dict[str, Any]) -> str:
+    """The comparison as a few lines of text."""
+    lines = [f"cell {c['tyre']}-{c['layout']}: {c['verdict']}",
+             f"  run:     {c['command']}  (commit {str(c['git_commit'])[:7]}, {c['es_iterations']} ES iterations, "
+             f"{_minutes(c['cpu_seconds'])}), gap {_pct(c['gap_pct'])}",
+             f"  shipped: {c['shipped_command']}  (commit {str(c['shipped_git_commit'])[:7]}, "
+             f"{c['shipped_es_iterations']} ES iterations, {_minutes(c['shipped_cpu_seconds'])}), gap "
+             f"{_pct(c['shipped_gap_pct'])}",
+             f"  weights: {'the same' if c['same_weights'] else 'different'}"]
+    if c["spread"] is not None:
+        lines.append(f"  seed spread of the cell at {c['es_iterations']} ES iterations: {_pct(c['spread'][0])} .. "
+                     f"{_pct(c['spread'][1])} ({c['spread_runs']} runs of the seed table)")
+    if not c["shipped_packages_recorded"]:
+        lines.append("  packages: the shipped driver's meta.json records none")
+    for name, (mine, theirs) in c["other_packages"].items():
+        lines.append(f"  package {name}: {mine} here, {theirs} for the shipped driver")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m eval.reproduce", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path, help="a finished run folder of `python train.py` (e.g. runs/tyre4_awd)")
+    parser.add_argument("--seeds", type=Path, default=RESULTS / "seeds.json",
+                        help="the seed table's rows (default: %(default)s)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    run_driver = args.run / DRIVER
+    run = _meta(run_driver)
+    sac = run["settings"]["sac"]
+    rows = json.loads(args.seeds.read_text()) if args.seeds.is_file() else []
+    result = compare(run_driver, agents.model_folder(int(sac["tyre"]), str(sac["layout"])), rows)
+    print(report(result))
+    return VERDICTS[result["verdict"]]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""eval.reproduce: a run's driver against the shipped one and the seed spread of its cell."""
+
+import json
+import shutil
+
+import pytest
+
+import agents
+from eval import reproduce
+
+
+def _rows(*gaps, tyre=4, layout="awd", budget=4000):
+    return [{"tyre": tyre, "layout": layout, "seed": i, "gap_pct": g, "finished": True, "es_iterations": budget}
+            for i, g in enumerate(gaps)]
+
+
+@pytest.fixture
+def run(tmp_path):
+    """A run folder whose driver is a copy of the shipped gravel-AWD driver."""
+    folder = tmp_path / "tyre4_awd"
+    shutil.copytree(agents.model_folder(4, "awd"), folder / "driver")
+    return folder
+
+
+def _set_gap(run, gap, termination="finished"):
+    path = run / "driver" / "meta.json"
+    meta = json.loads(path.read_text())
+    meta["result"].update(gap_percent=gap, termination=termination)
+    path.write_text(json.dumps(meta))
+
+
+def _other_weights(run):
+    with open(run / "driver" / "policy.pt", "ab") as f:
+        f.write(b"\0")
+
+
+def _main(run, tmp_path, rows):
+    seeds = tmp_path / "seeds.json"
+    seeds.write_text(json.dumps(rows))
+    return reproduce.main([str(run), "--seeds", str(seeds)])
+
+
+def test_the_shipped_weights_are_identical_whatever_the_spread(run, tmp_path, capsys):
+    assert _main(run, tmp_path, _rows(10.0, 11.0)) == 0
+    assert "identical" in capsys.readouterr().out
+
+
+def test_other_weights_are_judged_by_the_seed_spread_of_the_cell_and_budget(run, tmp_path):
+    _other_weights(run)
+    shipped = json.loads((agents.model_folder(4, "awd") / "meta.json").read_text())["result"]["gap_percent"]
+    assert _main(run, tmp_path, _rows(shipped - 1.0, shipped + 1.0)) == 0  # inside [min, max]
+    assert _main(run, tmp_path, _rows(shipped + 0.5, shipped + 1.0)) == 1  # below the spread
+    assert _main(run, tmp_path, _rows(shipped - 1.0, shipped - 0.5)) == 1  # above it
+    # rows of another cell or another ES budget are no spread of this run
+    assert _main(run, tmp_path, _rows(0.0, 99.0, layout="fwd") + _rows(0.0, 99.0, budget=2500)) == 2
+    _set_gap(run, None, termination="off_road")
+    assert _main(run, tmp_path, _rows(0.0, 99.0)) == 1  # a nominal run that did not finish
+
+
+def test_a_folder_that_is_not_a_finished_run_is_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no driver meta.json"):
+        reproduce.main([str(tmp_path)])
