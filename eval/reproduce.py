@@ -15,6 +15,8 @@ seed spread. The verdict, also the exit status:
   seeds in the seed table (``results/seeds.json``, the rows of the run's ES budget);
 - 1 ``outside the seed spread``: other weights and a gap outside it, or a nominal run that did not finish;
 - 2 ``no seed spread``: other weights, and the seed table has no finished row of the cell at that budget.
+
+``--out results`` also records the comparison (``results/reproduction.{json,md}``, one row per cell and command).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import agents
 from agents.pipeline import DRIVER, es_budget
 from eval.envelope_draw import weights_digest
 from eval.leaderboard import RESULTS
+from uturn_env.files import write_atomic
 
 VERDICTS = {"identical": 0, "within the seed spread": 0, "outside the seed spread": 1, "no seed spread": 2}
 
@@ -80,8 +83,12 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
             "other_packages": {k: v for k, v in packages.items() if v[0] != v[1]} if shipped_packages else {}}
 
 
+def _number(value: float | None) -> str:
+    return "DNF" if value is None else f"{value:+.2f}"
+
+
 def _pct(value: float | None) -> str:
-    return "DNF" if value is None else f"{value:+.2f} %"
+    return "DNF" if value is None else f"{_number(value)} %"
 
 
 def _minutes(seconds: float | None) -> str:
@@ -103,8 +110,44 @@ def report(c: dict[str, Any]) -> str:
     if not c["shipped_packages_recorded"]:
         lines.append("  packages: the shipped driver's meta.json records none")
     for name, (mine, theirs) in c["other_packages"].items():
-        lines.append(f"  package {name}: {mine} here, {theirs} for the shipped driver")
+        lines.append(f"  package {name}: {mine or 'not installed'} here, {theirs or 'not installed'} for the shipped "
+                     "driver")
     return "\n".join(lines)
+
+
+TABLE = "reproduction"  # <out>/reproduction.{json,md}: the latest comparison of each cell and command
+
+
+def write_tables(result: dict[str, Any], out: Path) -> None:
+    """Add ``result`` to ``<out>/reproduction.json`` (replacing an earlier row of the same cell and command) and
+    rewrite the table."""
+    path = Path(out) / f"{TABLE}.json"
+    key = ("tyre", "layout", "command")
+    rows = [r for r in (json.loads(path.read_text()) if path.is_file() else [])
+            if [r[k] for k in key] != [result[k] for k in key]]
+    rows = sorted([*rows, result], key=lambda r: (r["tyre"], r["layout"], r["command"]))
+    write_atomic(path, json.dumps(rows, indent=1) + "\n")
+    lines = ["# Reproduction of the shipped drivers", "",
+             "Written by `python -m eval.reproduce RUN --out results`: a run of the one command (RUN, e.g. made on a "
+             "fresh clone in a fresh venv) against the shipped default driver of its cell. Same weights: sha256 of "
+             "`policy.pt`. Seed spread: min .. max gap of the cell's finished runs in the seed table "
+             "(`results/seeds.json`) at the run's ES budget. Gaps as the pipeline's nominal evaluation recorded "
+             "them (`meta.json`).", "",
+             "| cell | command | commit (run / shipped) | packages (run / shipped) | ES iterations | CPU-min (run / "
+             "shipped) | weights | gap run [%] | gap shipped [%] | seed spread [%] | verdict |",
+             "|---|---|---|---|---:|---|---|---:|---:|---|---|"]
+    for r in rows:
+        spread = "-" if r["spread"] is None else f"{_number(r['spread'][0])} .. {_number(r['spread'][1])}"
+        minutes = " / ".join("-" if v is None else f"{v / 60:.1f}"
+                             for v in (r["cpu_seconds"], r["shipped_cpu_seconds"]))
+        packages = ("not recorded for the shipped driver" if not r["shipped_packages_recorded"] else
+                    "; ".join(f"{k} {a or 'not installed'} / {b or 'not installed'}"
+                              for k, (a, b) in r["other_packages"].items()) or "the same")
+        lines.append(f"| {r['tyre']}-{r['layout']} | `{r['command']}` | {str(r['git_commit'])[:7]} / "
+                     f"{str(r['shipped_git_commit'])[:7]} | {packages} | {r['es_iterations']} | {minutes} | "
+                     f"{'same' if r['same_weights'] else 'different'} | {_number(r['gap_pct'])} | "
+                     f"{_number(r['shipped_gap_pct'])} | {spread} | {r['verdict']} |")
+    write_atomic(Path(out) / f"{TABLE}.md", "\n".join(lines) + "\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("run", type=Path, help="a finished run folder of `python train.py` (e.g. runs/tyre4_awd)")
     parser.add_argument("--seeds", type=Path, default=RESULTS / "seeds.json",
                         help="the seed table's rows (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"also record the comparison in OUT/{TABLE}.{{json,md}} (e.g. results)")
     return parser
 
 
@@ -123,6 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = json.loads(args.seeds.read_text()) if args.seeds.is_file() else []
     result = compare(run_driver, agents.model_folder(int(sac["tyre"]), str(sac["layout"])), rows)
     print(report(result))
+    if args.out is not None:
+        write_tables(result, args.out)
     return VERDICTS[result["verdict"]]
 
 

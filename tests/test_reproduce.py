@@ -60,3 +60,23 @@ def test_other_weights_are_judged_by_the_seed_spread_of_the_cell_and_budget(run,
 def test_a_folder_that_is_not_a_finished_run_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="no driver meta.json"):
         reproduce.main([str(tmp_path)])
+
+
+def test_the_table_keeps_the_latest_comparison_of_each_cell_and_command(run, tmp_path):
+    rows = _rows(0.0, 99.0)
+    out = tmp_path / "results"
+    for _ in range(2):
+        _main(run, tmp_path, rows)
+        reproduce.main([str(run), "--seeds", str(tmp_path / "seeds.json"), "--out", str(out)])
+    table = json.loads((out / "reproduction.json").read_text())
+    assert [(r["command"], r["verdict"]) for r in table] == [("python train.py --tyre 4 --layout awd", "identical")]
+    path = run / "driver" / "meta.json"
+    meta = json.loads(path.read_text())
+    meta["command"] += " --seed 1"
+    path.write_text(json.dumps(meta))
+    _other_weights(run)
+    reproduce.main([str(run), "--seeds", str(tmp_path / "seeds.json"), "--out", str(out)])
+    table = json.loads((out / "reproduction.json").read_text())
+    assert [r["verdict"] for r in table] == ["identical", "within the seed spread"]
+    markdown = (out / "reproduction.md").read_text()
+    assert "| 4-awd | `python train.py --tyre 4 --layout awd --seed 1` |" in markdown and "| same |" in markdown
