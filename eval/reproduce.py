@@ -45,6 +45,15 @@ def _meta(folder: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def _cell(meta: dict[str, Any], folder: Path) -> tuple[int, str]:
+    """The (tyre, layout) a driver was trained for, from the settings its ``meta.json`` records."""
+    sac = (meta.get("settings") or {}).get("sac")
+    if not sac:
+        raise ValueError(f"{folder}/meta.json records no run settings (a driver made before they were recorded): "
+                         "its cell cannot be read from it")
+    return int(sac["tyre"]), str(sac["layout"])
+
+
 def _gap(meta: dict[str, Any]) -> float | None:
     result = meta.get("result") or {}
     gap = result.get("gap_percent")
@@ -55,7 +64,7 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     """The comparison of the driver folder ``run_driver`` with the shipped driver folder ``shipped``; ``seed_rows``
     are seed-table rows (``eval.sweep``), of which those of the run's cell and ES budget give the spread."""
     run, ship = _meta(run_driver), _meta(shipped)
-    tyre, layout = int(run["settings"]["sac"]["tyre"]), str(run["settings"]["sac"]["layout"])
+    tyre, layout = _cell(run, run_driver)
     budget = es_budget(run)
     spread = sorted(float(r["gap_pct"]) for r in seed_rows
                     if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("finished")
@@ -163,10 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     run_driver = args.run / DRIVER
-    run = _meta(run_driver)
-    sac = run["settings"]["sac"]
+    tyre, layout = _cell(_meta(run_driver), run_driver)
     rows = json.loads(args.seeds.read_text()) if args.seeds.is_file() else []
-    result = compare(run_driver, agents.model_folder(int(sac["tyre"]), str(sac["layout"])), rows)
+    result = compare(run_driver, agents.model_folder(tyre, layout), rows)
     print(report(result))
     if args.out is not None:
         write_tables(result, args.out)

@@ -80,3 +80,12 @@ def test_the_table_keeps_the_latest_comparison_of_each_cell_and_command(run, tmp
     assert [r["verdict"] for r in table] == ["identical", "within the seed spread"]
     markdown = (out / "reproduction.md").read_text()
     assert "| 4-awd | `python train.py --tyre 4 --layout awd --seed 1` |" in markdown and "| same |" in markdown
+
+
+def test_a_driver_without_its_run_settings_is_named(run):
+    path = run / "driver" / "meta.json"
+    meta = json.loads(path.read_text())
+    del meta["settings"]
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="records no run settings"):
+        reproduce.main([str(run)])
