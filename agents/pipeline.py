@@ -283,6 +283,14 @@ def es_budget(meta: dict[str, Any]) -> int | None:
     return None if budget is None else int(budget)
 
 
+def nominal_gap(meta: dict[str, Any]) -> float | None:
+    """The gap [%] to the optimum of a driver's nominal run as its ``meta.json`` records it (None: it did not
+    finish)."""
+    result = meta.get("result") or {}
+    gap = result.get("gap_percent")
+    return float(gap) if result.get("termination") == "finished" and gap is not None else None
+
+
 def kept_folder(run_dir: Path, state: dict[str, Any]) -> Path:
     """The folder whose ``sac/`` and ``es/`` made the run's driver: the kept candidate's, or the run's own."""
     return Path(run_dir) / state["kept"] if state.get("kept") else Path(run_dir)

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import agents
-from agents.pipeline import DRIVER, es_budget
+from agents.pipeline import DRIVER, es_budget, nominal_gap
 from eval.envelope_draw import weights_digest
 from eval.leaderboard import RESULTS
 from uturn_env.files import write_atomic
@@ -54,12 +54,6 @@ def _cell(meta: dict[str, Any], folder: Path) -> tuple[int, str]:
     return int(sac["tyre"]), str(sac["layout"])
 
 
-def _gap(meta: dict[str, Any]) -> float | None:
-    result = meta.get("result") or {}
-    gap = result.get("gap_percent")
-    return float(gap) if result.get("termination") == "finished" and gap is not None else None
-
-
 def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The comparison of the driver folder ``run_driver`` with the shipped driver folder ``shipped``; ``seed_rows``
     are seed-table rows (``eval.sweep``), of which those of the run's cell and ES budget give the spread."""
@@ -69,7 +63,7 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     spread = sorted(float(r["gap_pct"]) for r in seed_rows
                     if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("finished")
                     and r.get("es_iterations") == budget)
-    gap = _gap(run)
+    gap = nominal_gap(run)
     same = weights_digest(run_driver) == weights_digest(shipped)
     if same:
         verdict = "identical"
@@ -83,7 +77,7 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     packages = {name: (version, (shipped_packages or {}).get(name))
                 for name, version in (run.get("packages") or {}).items()}
     return {"tyre": tyre, "layout": layout, "verdict": verdict, "same_weights": same, "gap_pct": gap,
-            "shipped_gap_pct": _gap(ship), "spread": [spread[0], spread[-1]] if spread else None,
+            "shipped_gap_pct": nominal_gap(ship), "spread": [spread[0], spread[-1]] if spread else None,
             "spread_runs": len(spread), "es_iterations": budget, "shipped_es_iterations": es_budget(ship),
             "command": run.get("command"), "shipped_command": ship.get("command"),
             "cpu_seconds": run.get("cpu_seconds"), "shipped_cpu_seconds": ship.get("cpu_seconds"),

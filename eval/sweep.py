@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.pipeline import DRIVER, STATE, es_budget, kept_folder, run_name
+from agents.pipeline import DRIVER, STATE, es_budget, kept_folder, nominal_gap, run_name
 from eval.envelope_draw import weights_digest
 from eval.leaderboard import RESULTS, parse_cells
 from uturn_env.files import write_atomic
@@ -97,11 +97,10 @@ def row_of(run_dir: Path) -> dict[str, Any]:
         episodes = robustness_runs(driver, int(state["tyre"]), str(state["layout"]), robustness_set())
         robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes), "weights": weights}
         write_atomic(cached, json.dumps(robust))
-    result = meta["result"]
-    gap = result.get("gap_percent")
-    finished = result.get("termination") == "finished"
+    gap = nominal_gap(meta)
+    finished = meta["result"].get("termination") == "finished"
     return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
-            "gap_pct": float(gap) if finished and gap is not None else math.nan, "finished": finished,
+            "gap_pct": math.nan if gap is None else gap, "finished": finished,
             "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
             "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta), "command": meta["command"],
             "run": str(run_dir),
@@ -120,10 +119,9 @@ def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]
     rows = []
     for name, screened in (state.get("candidates") or {}).items():
         inner = Path(run_dir) / name / STATE
-        result = (json.loads(inner.read_text()).get("driver") or {}).get("result") or {} if inner.exists() else {}
-        gap = result.get("gap_percent") if result.get("termination") == "finished" else None
+        driver = (json.loads(inner.read_text()).get("driver") or {}) if inner.exists() else {}
         rows.append({"seed": screened["seed"], "screen_time": screened["time"], "kept": name == state.get("kept"),
-                     "gap_pct": None if gap is None else float(gap), "ran_to_end": bool(result)})
+                     "gap_pct": nominal_gap(driver), "ran_to_end": bool(driver.get("result"))})
     return rows
 
 
