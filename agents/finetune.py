@@ -219,7 +219,10 @@ class ESConfig:
     and ``mine_starts`` fresh envelope starts on every pool model (:func:`mine_hard_cases`): a curriculum that puts
     the rare failures into many iterations in a row instead of one (prioritised replay of training cases, not of
     validation ones; README findings: with 2 of the 5 envelope starts from the list, the fast iterates finish
-    their validation cases again)."""
+    their validation cases again). With ``decay_iterations`` > 0 the last ``decay_iterations`` iterations of the
+    budget anneal the step: Adam's learning rate falls linearly from ``lr`` to ``lr * lr_final`` and the
+    perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`), so that the mean weights settle
+    instead of wandering by the step noise around the optimum of the ES objective."""
 
     iterations: int = 4000
     population: int = 48
@@ -246,6 +249,9 @@ class ESConfig:
     hard_cases: int = 2
     hard_list: int = 16
     mine_starts: int = 2
+    decay_iterations: int = 0
+    lr_final: float = 0.1
+    sigma_final: float = 1.0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -260,7 +266,7 @@ class ESConfig:
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
         for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts", "confirm_cases",
-                     "hard_cases", "hard_list", "mine_starts"):
+                     "hard_cases", "hard_list", "mine_starts", "decay_iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
@@ -276,6 +282,13 @@ class ESConfig:
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
             raise ValueError(f"nominal_starts must be an integer in [0, starts={self.starts}], "
                              f"got {self.nominal_starts!r}")
+        for name in ("lr_final", "sigma_final"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
+                raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
+        if self.decay_iterations > self.iterations:
+            raise ValueError(f"decay_iterations must be <= iterations ({self.iterations}), "
+                             f"got {self.decay_iterations!r}")
         if self.hard_cases and self.hard_list < 1:
             raise ValueError(f"hard_list must be an integer >= 1 with hard_cases, got {self.hard_list!r}")
         for name in ("robust", "eval_corners"):
@@ -298,7 +311,8 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: Options added to ESConfig after runs began to save their settings: the value that reproduces a run saved before
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
-                                 "hard_cases": 0, "hard_list": 16, "mine_starts": 2}
+                                 "hard_cases": 0, "hard_list": 16, "mine_starts": 2,
+                                 "decay_iterations": 0, "lr_final": 0.1, "sigma_final": 1.0}
 
 #: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver
 #: recorded with such a value was made by the command of its day (tests/test_agents.py marks it so); a finished
@@ -309,6 +323,27 @@ EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
+
+
+def decay(config: ESConfig, iteration: int) -> tuple[float, float]:
+    """(learning-rate factor, sigma factor) of an iteration: 1 before the last ``decay_iterations`` of the
+    budget, then falling linearly to ``lr_final`` / ``sigma_final``, reached by the last iteration."""
+    begin = config.iterations - config.decay_iterations
+    if not config.decay_iterations or iteration < begin:
+        return 1.0, 1.0
+    done = (iteration - begin + 1) / config.decay_iterations
+    return 1.0 - done * (1.0 - config.lr_final), 1.0 - done * (1.0 - config.sigma_final)
+
+
+#: Settings that a resumed run takes from the command, not from the run's saved ones: the budget and what depends
+#: on it. Allowed only where every iteration already run had the same step schedule (:func:`same_history`).
+BUDGET_OPTIONS = ("iterations", "decay_iterations", "lr_final", "sigma_final")
+
+
+def same_history(saved: ESConfig, new: ESConfig, done: int) -> bool:
+    """Whether ``new`` gives the first ``done`` iterations the same step schedule as ``saved``: a run resumed
+    with ``new`` then goes on exactly as one run of ``new`` from scratch would."""
+    return all(decay(saved, i) == decay(new, i) for i in range(done))
 
 
 def ramp_stage(config: ESConfig, iteration: int) -> float:
@@ -490,10 +525,12 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     if resume:
         if not state_file.exists():
             raise FileNotFoundError(f"--resume: no {CHECKPOINT} in {out}; start without --resume")
-        saved = json.loads((out / "finetune.json").read_text())
-        settings = {**LATER_OPTIONS, **saved, "iterations": es.iterations}
+        saved = {**LATER_OPTIONS, **json.loads((out / "finetune.json").read_text())}
         known = {f.name for f in fields(ESConfig)}
+        before = ESConfig(**{k: v for k, v in saved.items() if k in known})
+        settings = {**saved, **{k: getattr(es, k) for k in BUDGET_OPTIONS}}
         es = ESConfig(**{k: v for k, v in settings.items() if k in known})
+        es.check()
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or another --out")
     driver = SACDriver(settings["source"])
@@ -516,6 +553,11 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             env_steps = int(data["env_steps"]) if "env_steps" in data else 0
             episodes = int(data["episodes"]) if "episodes" in data else 0
             hard = [(int(m), int(s)) for m, s in data["hard"]] if "hard" in data else []
+        if not same_history(before, es, min(start_iteration, es.iterations)):
+            raise ValueError(f"--resume: {out} ran {start_iteration} iterations with a step schedule that these "
+                             f"settings change (decay_iterations {before.decay_iterations} -> "
+                             f"{es.decay_iterations} of {before.iterations} -> {es.iterations} iterations); a "
+                             "schedule may change only after the iterations already run")
         best_result = json.loads((out / "best" / "result.json").read_text()) if (out / "best").exists() else None
         log(f"resuming {out} at iteration {start_iteration}")
     out.mkdir(parents=True, exist_ok=True)
@@ -590,14 +632,16 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             hard = mine_hard_cases(partial(drive_cases, stage=ramp_stage(es, iteration)), hard, es, iteration)
         rng = np.random.default_rng([es.seed, iteration])
         eps = rng.standard_normal((iteration_shape(es, iteration)[0] // 2, vector.size))
-        thetas = np.concatenate([theta + es.sigma * eps, theta - es.sigma * eps])
+        lr_factor, sigma_factor = decay(es, iteration)
+        sigma, adam.lr = es.sigma * sigma_factor, es.lr * lr_factor
+        thetas = np.concatenate([theta + sigma * eps, theta - sigma * eps])
         batched = BatchedActor(vector.split(thetas))
         starts = iteration_starts(rng, es, iteration)
         if es.hard_cases and not is_plain(es, iteration):
             starts = with_hard_cases(starts, hard, es, iteration)
         costs, finished, _ = rollouts(thetas, starts, ramp_stage(es, iteration), batched)
         mean_cost = candidate_costs(costs, starts, es.perturbed_weight)
-        theta = theta + adam.step(es_gradient(eps, mean_cost, es.sigma))
+        theta = theta + adam.step(es_gradient(eps, mean_cost, sigma))
         result = None
         if (iteration + 1) % es.eval_every == 0 or iteration + 1 == es.iterations:
             result = evaluate_theta(theta, beat=best_score)

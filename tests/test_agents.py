@@ -516,6 +516,46 @@ def test_a_finished_fine_tuning_given_a_larger_budget_goes_on_as_one_run_of_that
     assert evaluations(tmp_path / "short") == evaluations(tmp_path / "whole")
 
 
+def test_the_step_decay_falls_linearly_over_the_last_iterations_of_the_budget():
+    from agents.finetune import ESConfig, decay
+
+    config = ESConfig(iterations=10, decay_iterations=4, lr_final=0.2, sigma_final=0.6)
+    factors = [decay(config, i) for i in range(10)]
+    assert factors[:6] == [(1.0, 1.0)] * 6
+    # iteration 6 + k is step k + 1 of 4 from 1 down to the final factor
+    for k in range(4):
+        assert factors[6 + k] == pytest.approx((1 - (k + 1) / 4 * 0.8, 1 - (k + 1) / 4 * 0.4), abs=1e-15)
+    assert decay(ESConfig(iterations=10), 9) == (1.0, 1.0)
+    with pytest.raises(ValueError, match="decay_iterations must be <= iterations"):
+        ESConfig(iterations=10, decay_iterations=11).check()
+    with pytest.raises(ValueError, match="lr_final must be a number in"):
+        ESConfig(lr_final=0.0).check()
+
+
+def test_a_finished_fine_tuning_resumed_with_a_decay_after_it_goes_on_as_one_run_with_that_decay(tmp_path):
+    """A run of 4 iterations without decay, resumed with 6 and the last 2 decayed, ends as one run of 6 with that
+    decay; the decay changes the run; a decay over iterations already run is refused."""
+    import agents.finetune as ft
+
+    tiny = dict(population=4, starts=2, robust=False, eval_every=2, eval_starts=1)
+    quiet = dict(log=lambda _: None)
+    decayed = ft.ESConfig(iterations=6, decay_iterations=2, lr_final=0.1, sigma_final=0.5, **tiny)
+    ft.finetune(4, "fwd", tmp_path / "whole", config=decayed, **quiet)
+    ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(iterations=6, **tiny), **quiet)
+    ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=4, **tiny), **quiet)
+    with pytest.raises(ValueError, match="step schedule"):
+        ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=6, decay_iterations=3, **tiny),
+                    resume=True, **quiet)
+    ft.finetune(4, "fwd", tmp_path / "short", config=decayed, resume=True, **quiet)
+
+    def theta(name):
+        with np.load(tmp_path / name / ft.CHECKPOINT) as data:
+            return data["theta"]
+
+    assert np.array_equal(theta("short"), theta("whole"))
+    assert not np.array_equal(theta("plain"), theta("whole"))
+
+
 def test_an_evaluation_that_cannot_beat_the_kept_actor_skips_the_other_runs(monkeypatch):
     import agents.training as training
     from agents import SACDriver, model_folder
