@@ -24,8 +24,9 @@ Built-in sources (``--drivers``):
 ``sac``            the shipped SAC driver of the cell (``agents/models/tyre{T}_{layout}/``, :func:`agents.load`)
 ``sac-es``         the shipped SAC driver fine-tuned by evolution strategies (``agents/models/sac-es/``,
                    :mod:`agents.finetune`; pure RL too)
-``run:<name>``     a training run's best checkpoint ``runs/<name>/best/``, in the cell it was trained on
-``runs``           all of ``runs/*/best``
+``run:<name>``     a training run's driver, ``runs/<name>/driver/`` (``python train.py``) or ``best/`` (one
+                   stage), in the cell it was trained on
+``runs``           every run under ``runs/`` that holds a driver
 =================  ======================================================================================
 
 Plug-ins (``--driver SPEC``, repeatable; ``LABEL=SPEC`` names the rows ``LABEL``):
@@ -162,11 +163,27 @@ def run_cell(folder: Path) -> tuple[int, str]:
     return int(config.tyre), str(config.layout)
 
 
+#: Where a run folder keeps its driver: ``driver/`` of a pipeline run (``python train.py``), else ``best/`` (a
+#: single stage's kept checkpoint, e.g. ``agents.training.train``).
+RUN_DRIVERS = ("driver", "best")
+
+
+def _is_driver(folder: Path) -> bool:
+    return (folder / "policy.pt").is_file() and (folder / "config.json").is_file()
+
+
+def run_driver_folder(run: Path) -> Path | None:
+    """The driver folder of a run folder (:data:`RUN_DRIVERS`, the first that holds a driver), or None."""
+    return next((run / name for name in RUN_DRIVERS if _is_driver(run / name)), None)
+
+
 def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
-    """``run:<name>``: the best checkpoint of ``runs/<name>/``, in its own cell only."""
-    folder = Path(runs_dir) / name / "best"
-    if not (folder / "policy.pt").is_file() or not (folder / "config.json").is_file():
-        raise DriverSpecError(f"run:{name}: no checkpoint in {folder} (expected policy.pt and config.json)")
+    """``run:<name>``: the driver of ``runs/<name>/`` (:data:`RUN_DRIVERS`), in its own cell only."""
+    found = run_driver_folder(Path(runs_dir) / name)
+    if found is None:
+        raise DriverSpecError(f"run:{name}: no driver in {Path(runs_dir) / name}/ (expected "
+                              f"{' or '.join(f'{n}/' for n in RUN_DRIVERS)} with policy.pt and config.json)")
+    folder = found
     cell = run_cell(folder)
 
     def make(tyre: int, layout: str) -> Driver:
@@ -178,12 +195,12 @@ def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
 
 
 def discover_runs(runs_dir: Path = RUNS) -> list[DriverSource]:
-    """Every ``runs/*/best`` checkpoint, sorted by run name."""
+    """The driver of every run folder under ``runs_dir`` that holds one (:func:`run_driver_folder`), by name."""
     runs_dir = Path(runs_dir)
     if not runs_dir.is_dir():
         return []
-    return [run_source(best.parent.name, runs_dir) for best in sorted(runs_dir.glob("*/best"))
-            if (best / "policy.pt").is_file() and (best / "config.json").is_file()]
+    return [run_source(run.name, runs_dir) for run in sorted(runs_dir.iterdir())
+            if run.is_dir() and run_driver_folder(run) is not None]
 
 
 def builtin_sources(names: Sequence[str] | None = None, runs_dir: Path = RUNS) -> list[DriverSource]:
@@ -368,4 +385,5 @@ def resolve_sources(drivers: Sequence[str] | None = None, plugins: Sequence[str]
 
 
 __all__ = ["BUILTIN_NAMES", "DriverSource", "DriverSpecError", "SB3Driver", "builtin_sources", "check_control_period",
-           "discover_runs", "load_callable", "load_sb3", "plugin_source", "resolve_sources", "run_cell", "run_source"]
+           "discover_runs", "load_callable", "load_sb3", "plugin_source", "resolve_sources", "run_cell",
+           "run_driver_folder", "run_source"]

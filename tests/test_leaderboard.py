@@ -241,9 +241,17 @@ def test_runs_are_found_in_their_own_cell(tmp_path) -> None:
     (best / "config.json").write_text(json.dumps({"tyre": 2, "layout": "rwd"}))
     (best / "policy.pt").write_bytes(b"")
     (tmp_path / "unfinished" / "best").mkdir(parents=True)  # no checkpoint yet: ignored
+    # a pipeline run (python train.py): its driver/ is the run's driver, not a stage's best/ inside it
+    pipeline = tmp_path / "tyre3_fwd"
+    for folder, cell in ((pipeline / "driver", (3, "fwd")), (pipeline / "best", (1, "awd"))):
+        folder.mkdir(parents=True)
+        (folder / "config.json").write_text(json.dumps({"tyre": cell[0], "layout": cell[1]}))
+        (folder / "policy.pt").write_bytes(b"")
     sources = discover_runs(tmp_path)
-    assert [(s.name, s.cells) for s in sources] == [("run:my_run", ((2, "rwd"),))]
+    assert [(s.name, s.cells) for s in sources] == [("run:my_run", ((2, "rwd"),)), ("run:tyre3_fwd", ((3, "fwd"),))]
     assert sources[0].make(4, "awd") is None  # never loaded outside its cell
+    with pytest.raises(DriverSpecError, match="no driver in"):
+        resolve_sources(["run:unfinished"], [], None, tmp_path)
 
 
 def test_sb3_zip_plugin(tmp_path) -> None:
