@@ -220,11 +220,13 @@ class ESConfig:
     the rare failures into many iterations in a row instead of one (prioritised replay of training cases, not of
     validation ones; README findings: with 2 of the 5 envelope starts from the list, the fast iterates finish
     their validation cases again). With ``decay_iterations`` > 0 the last ``decay_iterations`` iterations of the
-    budget anneal the step: Adam's learning rate falls linearly from ``lr`` to ``lr * lr_final`` and the
-    perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`), so that the mean weights settle
-    instead of wandering by the step noise around the optimum of the ES objective."""
+    budget (all of it where it is shorter) anneal the search: Adam's learning rate falls linearly from ``lr`` to
+    ``lr * lr_final`` and the perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`). By
+    default only sigma falls, to half: ES descends the cost smoothed over perturbations of size sigma, and a
+    smaller one brings that objective nearer the actor's own cost (README findings: a lower learning rate
+    slowed the descent and gained nothing)."""
 
-    iterations: int = 4000
+    iterations: int = 4800
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -249,9 +251,9 @@ class ESConfig:
     hard_cases: int = 2
     hard_list: int = 16
     mine_starts: int = 2
-    decay_iterations: int = 0
-    lr_final: float = 0.1
-    sigma_final: float = 1.0
+    decay_iterations: int = 800
+    lr_final: float = 1.0
+    sigma_final: float = 0.5
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -286,9 +288,6 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0.0 < value <= 1.0):
                 raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
-        if self.decay_iterations > self.iterations:
-            raise ValueError(f"decay_iterations must be <= iterations ({self.iterations}), "
-                             f"got {self.decay_iterations!r}")
         if self.hard_cases and self.hard_list < 1:
             raise ValueError(f"hard_list must be an integer >= 1 with hard_cases, got {self.hard_list!r}")
         for name in ("robust", "eval_corners"):
@@ -312,14 +311,18 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
                                  "hard_cases": 0, "hard_list": 16, "mine_starts": 2,
-                                 "decay_iterations": 0, "lr_final": 0.1, "sigma_final": 1.0}
+                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 1.0}
 
 #: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver
 #: recorded with such a value was made by the command of its day (tests/test_agents.py marks it so); a finished
 #: run resumed with today's larger ``iterations`` goes on exactly as one run of that budget (tested), so it is
 #: made again by ``--resume`` alone. 2500 -> 4000 ES iterations: every one-command run still improved at 2500
 #: (its kept actor from the last 250 iterations), and the extra 1500 keep the heaviest cell under 60 CPU-minutes.
-EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
+#: 4000 -> 4800 with sigma halved over the last 800 (README findings: of 800 more iterations at a constant sigma,
+#: with the learning rate decayed, with both, and with sigma to 0.5 or 0.3 alone, sigma to 0.5 came nearest the
+#: optimum on dry FWD and dirt AWD); a 4000-iteration run resumed to it goes on as one run of it (the decay begins
+#: after its last iteration).
+EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500, 4000)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
@@ -327,11 +330,13 @@ CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) h
 
 def decay(config: ESConfig, iteration: int) -> tuple[float, float]:
     """(learning-rate factor, sigma factor) of an iteration: 1 before the last ``decay_iterations`` of the
-    budget, then falling linearly to ``lr_final`` / ``sigma_final``, reached by the last iteration."""
-    begin = config.iterations - config.decay_iterations
-    if not config.decay_iterations or iteration < begin:
+    budget (the whole budget where it is shorter), then falling linearly to ``lr_final`` / ``sigma_final``,
+    reached by the last iteration."""
+    length = min(config.decay_iterations, config.iterations)
+    begin = config.iterations - length
+    if not length or iteration < begin:
         return 1.0, 1.0
-    done = (iteration - begin + 1) / config.decay_iterations
+    done = (iteration - begin + 1) / length
     return 1.0 - done * (1.0 - config.lr_final), 1.0 - done * (1.0 - config.sigma_final)
 
 

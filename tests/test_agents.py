@@ -302,7 +302,8 @@ def test_finetune_writes_a_loadable_driver_and_resumes(tmp_path):
     from agents.finetune import ESConfig, finetune
 
     out = tmp_path / "es"
-    small = {"iterations": 2, "population": 4, "starts": 2, "eval_every": 1, "eval_starts": 2, "robust": False}
+    small = {"iterations": 2, "population": 4, "starts": 2, "eval_every": 1, "eval_starts": 2, "robust": False,
+             "decay_iterations": 0}  # a step decay at the end of the budget would not let a resume extend it
     first = finetune(4, "fwd", out, config=ESConfig(**small), log=lambda _: None)
     assert first["finish_rate"] == 1.0 and (out / "best" / "policy.pt").exists()
     rows = (out / "es.csv").read_text().splitlines()
@@ -501,7 +502,7 @@ def test_a_finished_fine_tuning_given_a_larger_budget_goes_on_as_one_run_of_that
     import agents.finetune as ft
 
     tiny = dict(population=4, starts=2, plain_iterations=2, eval_every=2, eval_starts=1, model_pool=2,
-                mine_starts=1, hard_list=2, hard_cases=1, eval_corners=False)
+                mine_starts=1, hard_list=2, hard_cases=1, eval_corners=False, decay_iterations=0)
     ft.finetune(4, "fwd", tmp_path / "whole", config=ft.ESConfig(iterations=6, **tiny), log=lambda _: None)
     ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=4, **tiny), log=lambda _: None)
     ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=6, **tiny), resume=True,
@@ -525,9 +526,9 @@ def test_the_step_decay_falls_linearly_over_the_last_iterations_of_the_budget():
     # iteration 6 + k is step k + 1 of 4 from 1 down to the final factor
     for k in range(4):
         assert factors[6 + k] == pytest.approx((1 - (k + 1) / 4 * 0.8, 1 - (k + 1) / 4 * 0.4), abs=1e-15)
-    assert decay(ESConfig(iterations=10), 9) == (1.0, 1.0)
-    with pytest.raises(ValueError, match="decay_iterations must be <= iterations"):
-        ESConfig(iterations=10, decay_iterations=11).check()
+    assert decay(ESConfig(iterations=10, decay_iterations=0), 9) == (1.0, 1.0)
+    # a budget shorter than the decay decays over all of it
+    assert decay(ESConfig(iterations=2, decay_iterations=800, sigma_final=0.5), 0) == (1.0, 0.75)
     with pytest.raises(ValueError, match="lr_final must be a number in"):
         ESConfig(lr_final=0.0).check()
 
@@ -541,8 +542,8 @@ def test_a_finished_fine_tuning_resumed_with_a_decay_after_it_goes_on_as_one_run
     quiet = dict(log=lambda _: None)
     decayed = ft.ESConfig(iterations=6, decay_iterations=2, lr_final=0.1, sigma_final=0.5, **tiny)
     ft.finetune(4, "fwd", tmp_path / "whole", config=decayed, **quiet)
-    ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(iterations=6, **tiny), **quiet)
-    ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=4, **tiny), **quiet)
+    ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(iterations=6, decay_iterations=0, **tiny), **quiet)
+    ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=4, decay_iterations=0, **tiny), **quiet)
     with pytest.raises(ValueError, match="step schedule"):
         ft.finetune(4, "fwd", tmp_path / "short", config=ft.ESConfig(iterations=6, decay_iterations=3, **tiny),
                     resume=True, **quiet)

@@ -108,13 +108,15 @@ def test_resume_continues_the_stage_it_reached(tmp_path):
     # like a kill after the SAC checkpoint: a larger budget continues SAC, then runs ES
     longer = [*TINY_SAC]
     longer[1] = longer[-1] = "600"
-    resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES, *ONE)
+    no_decay = ["--es-decay-iterations", "0"]  # a step decay at the end of the budget would not let it grow
+    resumed = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer, *TINY_ES, *ONE,
+                    *no_decay)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming" in resumed.stdout and "at 400 steps" in resumed.stdout
     state = json.loads((out / "pipeline.json").read_text())
     assert state["stages"]["sac"]["env_steps"] == 600 and state["stages"]["es"]["iterations"] == 2
     more = train("--tyre", "4", "--layout", "rwd", "--out", str(out), "--resume", *longer,
-                 *TINY_ES[:1], "3", *TINY_ES[2:], *ONE)
+                 *TINY_ES[:1], "3", *TINY_ES[2:], *ONE, *no_decay)
     assert more.returncode == 0, more.stderr[-3000:]
     assert "stage sac: already done" in more.stdout and "resuming" in more.stdout
     rows = (out / "es" / "es.csv").read_text().splitlines()
