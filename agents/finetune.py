@@ -224,7 +224,9 @@ class ESConfig:
     ``lr * lr_final`` and the perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`). By
     default only sigma falls, to half: ES descends the cost smoothed over perturbations of size sigma, and a
     smaller one brings that objective nearer the actor's own cost (README findings: a lower learning rate
-    slowed the descent and gained nothing)."""
+    slowed the descent and gained nothing). With ``decay_confirm_cases`` > 0 a new kept actor of the decay phase
+    must also finish that many more confirmation cases (as ``confirm_cases``, :func:`confirm_count`): the sharper
+    iterates of a smaller sigma pass the validation cases more often than the envelope."""
 
     iterations: int = 4800
     population: int = 48
@@ -254,6 +256,7 @@ class ESConfig:
     decay_iterations: int = 800
     lr_final: float = 1.0
     sigma_final: float = 0.5
+    decay_confirm_cases: int = 0
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -268,7 +271,7 @@ class ESConfig:
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a number > 0, got {value!r}")
         for name in ("plain_iterations", "ramp_iterations", "plain_population", "plain_starts", "confirm_cases",
-                     "hard_cases", "hard_list", "mine_starts", "decay_iterations"):
+                     "hard_cases", "hard_list", "mine_starts", "decay_iterations", "decay_confirm_cases"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
@@ -276,9 +279,10 @@ class ESConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
-        if self.eval_starts + self.confirm_cases > CONFIRM_SEED_ROOM:
-            raise ValueError(f"eval_starts + confirm_cases must be <= {CONFIRM_SEED_ROOM} (validation seeds 1000 + k "
-                             f"stay below the corners' 2000 + k), got {self.eval_starts} + {self.confirm_cases}")
+        if self.eval_starts + self.confirm_cases + self.decay_confirm_cases > CONFIRM_SEED_ROOM:
+            raise ValueError(f"eval_starts + confirm_cases + decay_confirm_cases must be <= {CONFIRM_SEED_ROOM} "
+                             f"(validation seeds 1000 + k stay below the corners' 2000 + k), got {self.eval_starts} "
+                             f"+ {self.confirm_cases} + {self.decay_confirm_cases}")
         if self.plain_population % 2:
             raise ValueError(f"plain_population must be even (antithetic pairs), got {self.plain_population}")
         if not (isinstance(self.nominal_starts, int) and 0 <= self.nominal_starts <= self.starts):
@@ -311,7 +315,7 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
                                  "hard_cases": 0, "hard_list": 16, "mine_starts": 2,
-                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 1.0}
+                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 1.0, "decay_confirm_cases": 0}
 
 #: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver
 #: recorded with such a value was made by the command of its day (tests/test_agents.py marks it so); a finished
@@ -342,13 +346,28 @@ def decay(config: ESConfig, iteration: int) -> tuple[float, float]:
 
 #: Settings that a resumed run takes from the command, not from the run's saved ones: the budget and what depends
 #: on it. Allowed only where every iteration already run had the same step schedule (:func:`same_history`).
-BUDGET_OPTIONS = ("iterations", "decay_iterations", "lr_final", "sigma_final")
+BUDGET_OPTIONS = ("iterations", "decay_iterations", "lr_final", "sigma_final", "decay_confirm_cases")
 
 
 def same_history(saved: ESConfig, new: ESConfig, done: int) -> bool:
     """Whether ``new`` gives the first ``done`` iterations the same step schedule as ``saved``: a run resumed
     with ``new`` then goes on exactly as one run of ``new`` from scratch would."""
-    return all(decay(saved, i) == decay(new, i) for i in range(done))
+    return all(decay(saved, i) == decay(new, i) and confirm_count(saved, i) == confirm_count(new, i)
+               for i in range(done))
+
+
+def in_decay(config: ESConfig, iteration: int) -> bool:
+    """Whether an iteration is one of the last ``decay_iterations`` of the budget (:func:`decay`)."""
+    return bool(config.decay_iterations) and iteration >= config.iterations - min(config.decay_iterations,
+                                                                                  config.iterations)
+
+
+def confirm_count(config: ESConfig, iteration: int) -> int:
+    """How many confirmation cases a new kept actor must finish at the evaluation after ``iteration``: the
+    ``confirm_cases``, and in the decay phase ``decay_confirm_cases`` more (robust runs)."""
+    if not config.robust:
+        return 0
+    return config.confirm_cases + (config.decay_confirm_cases if in_decay(config, iteration) else 0)
 
 
 def ramp_stage(config: ESConfig, iteration: int) -> float:
@@ -387,10 +406,11 @@ def validation_cases(count: int, envelope: Envelope = ENVELOPE, corners: Envelop
     return cases
 
 
-def confirmation_cases(config: ESConfig) -> list[Case]:
-    """The further validation cases that confirm a new kept actor (``ESConfig.confirm_cases``): those of
-    :func:`validation_cases` after the first ``eval_starts``."""
-    return validation_cases(config.eval_starts + config.confirm_cases)[config.eval_starts:]
+def confirmation_cases(config: ESConfig, count: int | None = None) -> list[Case]:
+    """The further validation cases that confirm a new kept actor (``count``, default ``ESConfig.confirm_cases``):
+    those of :func:`validation_cases` after the first ``eval_starts``."""
+    count = config.confirm_cases if count is None else count
+    return validation_cases(config.eval_starts + count)[config.eval_starts:]
 
 
 def is_plain(config: ESConfig, iteration: int) -> bool:
@@ -571,7 +591,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
     env_kwargs = config_sac.env_kwargs()
     pool = training_models(envelope, es.model_pool, es.seed) if es.robust else []
     cases = validation_cases(es.eval_starts, corners=envelope if es.eval_corners else None) if es.robust else None
-    confirm = confirmation_cases(es) if es.robust and es.confirm_cases else []
+    confirm_lists = {n: confirmation_cases(es, n) for n in {confirm_count(es, 0), confirm_count(es, es.iterations - 1)}}
     vecs: dict[tuple[int, int, float], UTurnVectorEnv] = {}
 
     def vec_for(model: int, cars: int, stage: float = 1.0) -> UTurnVectorEnv:
@@ -654,6 +674,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
                           es_finished=float(finished.mean()), wall_s=round(wall_before + time.perf_counter() - t0, 1),
                           cpu_s=round(cpu_before + cpu_time() - c0, 1))
             tag = ""
+            confirm = confirm_lists[confirm_count(es, iteration)]
             if score(result) > best_score and confirm:
                 check = evaluate(PolicyDriver(driver.policy), config_sac, 0, cases=confirm)  # nominal + confirm
                 result["confirm_finished"] = round(check["finish_rate"] * (len(confirm) + 1)) - 1

@@ -390,7 +390,7 @@ def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypat
     config = ESConfig(eval_starts=3, confirm_cases=4)
     assert [c.seed for c in confirmation_cases(config)] == [1003, 1004, 1005, 1006]  # after the validation ones
     assert confirmation_cases(config) == validation_cases(7)[3:]  # of the same kind
-    with pytest.raises(ValueError, match="eval_starts \\+ confirm_cases must be <= 1000"):
+    with pytest.raises(ValueError, match="eval_starts \\+ confirm_cases \\+ decay_confirm_cases must be <= 1000"):
         ESConfig(eval_starts=20, confirm_cases=990).check()
     calls = []
 
@@ -411,6 +411,12 @@ def test_a_new_kept_actor_must_finish_the_confirmation_cases(tmp_path, monkeypat
     calls.clear()
     best = ft.finetune(4, "fwd", tmp_path / "plain", config=ft.ESConfig(**tiny), log=lambda _: None)
     assert calls == [[1000], [1000], [1000]] and best["iteration"] == 2  # without confirmation: the fastest
+    # decay_confirm_cases: only the evaluations of the decay phase (the last 2 of 4 iterations) confirm
+    calls.clear()
+    best = ft.finetune(4, "fwd", tmp_path / "decay", config=ft.ESConfig(**{**tiny, "iterations": 4},
+                       decay_iterations=2, decay_confirm_cases=2), log=lambda _: None)
+    assert calls == [[1000], [1000], [1000], [1000], [1001, 1002], [1000], [1001, 1002]]
+    assert best["iteration"] == 2  # the fastest before the decay phase; the later ones failed their confirmation
 
 
 def test_the_hard_list_holds_the_failures_first_then_the_runs_nearest_to_an_edge():
