@@ -221,14 +221,17 @@ class ESConfig:
     validation ones; README findings: with 2 of the 5 envelope starts from the list, the fast iterates finish
     their validation cases again). With ``decay_iterations`` > 0 the last ``decay_iterations`` iterations of the
     budget (all of it where it is shorter) anneal the search: Adam's learning rate falls linearly from ``lr`` to
-    ``lr * lr_final`` and the perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`). By
-    default only sigma falls, to half: ES descends the cost smoothed over perturbations of size sigma, and a
-    smaller one brings that objective nearer the actor's own cost (README findings: a lower learning rate
-    slowed the descent and gained nothing). With ``decay_confirm_cases`` > 0 a new kept actor of the decay phase
-    must also finish that many more confirmation cases (as ``confirm_cases``, :func:`confirm_count`): the sharper
-    iterates of a smaller sigma pass the validation cases more often than the envelope."""
+    ``lr * lr_final`` and the perturbation scale from ``sigma`` to ``sigma * sigma_final`` (:func:`decay`). With the
+    defaults of the last two only sigma falls, to half: ES descends the cost smoothed over perturbations of size
+    sigma, and a smaller one brings that objective nearer the actor's own cost (README findings: a lower learning
+    rate slowed the descent and gained nothing). With ``decay_confirm_cases`` > 0 a new kept actor of the decay
+    phase must also finish that many more confirmation cases (as ``confirm_cases``, :func:`confirm_count`). Both
+    stay off by default (README findings: ``--es-iterations 4800 --es-decay-iterations 800`` came nearer the optimum
+    in every cell where it kept another actor, but the drivers of several cells left the road in runs of the
+    robustness set and the envelope draw that the 4000-iteration drivers finished, 100 confirmation cases or
+    not)."""
 
-    iterations: int = 4800
+    iterations: int = 4000
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -253,7 +256,7 @@ class ESConfig:
     hard_cases: int = 2
     hard_list: int = 16
     mine_starts: int = 2
-    decay_iterations: int = 800
+    decay_iterations: int = 0
     lr_final: float = 1.0
     sigma_final: float = 0.5
     decay_confirm_cases: int = 0
@@ -315,18 +318,15 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
                                  "hard_cases": 0, "hard_list": 16, "mine_starts": 2,
-                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 1.0, "decay_confirm_cases": 0}
+                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 0.5, "decay_confirm_cases": 0}
+# (without a decay, lr_final and sigma_final change nothing: any value reproduces such a run; today's defaults)
 
 #: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver
 #: recorded with such a value was made by the command of its day (tests/test_agents.py marks it so); a finished
 #: run resumed with today's larger ``iterations`` goes on exactly as one run of that budget (tested), so it is
 #: made again by ``--resume`` alone. 2500 -> 4000 ES iterations: every one-command run still improved at 2500
 #: (its kept actor from the last 250 iterations), and the extra 1500 keep the heaviest cell under 60 CPU-minutes.
-#: 4000 -> 4800 with sigma halved over the last 800 (README findings: of 800 more iterations at a constant sigma,
-#: with the learning rate decayed, with both, and with sigma to 0.5 or 0.3 alone, sigma to 0.5 came nearest the
-#: optimum on dry FWD and dirt AWD); a 4000-iteration run resumed to it goes on as one run of it (the decay begins
-#: after its last iteration).
-EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500, 4000)}
+EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
