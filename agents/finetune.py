@@ -332,15 +332,19 @@ RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
 
 
+def decay_start(config: ESConfig) -> int:
+    """The first iteration of the decay phase: the last ``decay_iterations`` of the budget (all of it where it is
+    shorter); ``iterations`` (no iteration) without a decay."""
+    return config.iterations - min(config.decay_iterations, config.iterations)
+
+
 def decay(config: ESConfig, iteration: int) -> tuple[float, float]:
-    """(learning-rate factor, sigma factor) of an iteration: 1 before the last ``decay_iterations`` of the
-    budget (the whole budget where it is shorter), then falling linearly to ``lr_final`` / ``sigma_final``,
-    reached by the last iteration."""
-    length = min(config.decay_iterations, config.iterations)
-    begin = config.iterations - length
-    if not length or iteration < begin:
+    """(learning-rate factor, sigma factor) of an iteration: 1 before the decay phase (:func:`decay_start`), then
+    falling linearly to ``lr_final`` / ``sigma_final``, reached by the last iteration."""
+    begin = decay_start(config)
+    if iteration < begin:
         return 1.0, 1.0
-    done = (iteration - begin + 1) / length
+    done = (iteration - begin + 1) / (config.iterations - begin)
     return 1.0 - done * (1.0 - config.lr_final), 1.0 - done * (1.0 - config.sigma_final)
 
 
@@ -356,18 +360,12 @@ def same_history(saved: ESConfig, new: ESConfig, done: int) -> bool:
                for i in range(done))
 
 
-def in_decay(config: ESConfig, iteration: int) -> bool:
-    """Whether an iteration is one of the last ``decay_iterations`` of the budget (:func:`decay`)."""
-    return bool(config.decay_iterations) and iteration >= config.iterations - min(config.decay_iterations,
-                                                                                  config.iterations)
-
-
 def confirm_count(config: ESConfig, iteration: int) -> int:
     """How many confirmation cases a new kept actor must finish at the evaluation after ``iteration``: the
     ``confirm_cases``, and in the decay phase ``decay_confirm_cases`` more (robust runs)."""
     if not config.robust:
         return 0
-    return config.confirm_cases + (config.decay_confirm_cases if in_decay(config, iteration) else 0)
+    return config.confirm_cases + (config.decay_confirm_cases if iteration >= decay_start(config) else 0)
 
 
 def ramp_stage(config: ESConfig, iteration: int) -> float:
