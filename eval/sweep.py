@@ -138,7 +138,8 @@ def sweep(cells: Sequence[tuple[int, str]], seeds: Sequence[int], runs: Path, ad
     """Run every (cell, seed) as a Ray task (one CPU each); returns their rows as they are."""
     import ray
 
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+    # no address: a Ray instance of its own ("local"), not one that happens to run on this machine already
+    ray.init(address=address or "local", ignore_reinit_error=True, log_to_driver=False,
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}})
     task = ray.remote(num_cpus=1, max_retries=1)(run_one)
     order = run_order(cells, seeds, runs)

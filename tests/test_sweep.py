@@ -141,3 +141,26 @@ def test_run_order_started_runs_first_then_seed_by_seed(tmp_path):
     (tmp_path / run_name(4, "awd", 0)).mkdir()
     order = run_order([(1, "awd"), (2, "fwd"), (4, "awd")], [0, 1], tmp_path)
     assert order == [(4, "awd", 0), (1, "awd", 0), (2, "fwd", 0), (1, "awd", 1), (2, "fwd", 1), (4, "awd", 1)]
+
+
+def test_without_an_address_the_sweep_starts_a_ray_instance_of_its_own(monkeypatch, tmp_path):
+    """No --address: a new local Ray instance ("local"), not whatever instance already runs on the machine (which
+    ray.init() with no address would join, queueing the sweep behind that instance's work, on its code)."""
+    import ray
+
+    from eval.sweep import sweep
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_init(address=None, **kwargs):
+        seen.append(address)
+        raise Stop
+
+    monkeypatch.setattr(ray, "init", fake_init)
+    for given, expected in ((None, "local"), ("auto", "auto"), ("ray://head:10001", "ray://head:10001")):
+        with pytest.raises(Stop):
+            sweep([(4, "awd")], [0], tmp_path, address=given)
+        assert seen[-1] == expected
