@@ -163,27 +163,26 @@ def run_cell(folder: Path) -> tuple[int, str]:
     return int(config.tyre), str(config.layout)
 
 
-#: Where a run folder keeps its driver: ``driver/`` of a pipeline run (``python train.py``), else ``best/`` (a
-#: single stage's kept checkpoint, e.g. ``agents.training.train``).
-RUN_DRIVERS = ("driver", "best")
+def run_drivers() -> tuple[str, ...]:
+    """Where a run folder keeps its driver, in order: a pipeline run's (``python train.py``,
+    ``agents.pipeline.DRIVER``), else ``best/`` (a single stage's kept checkpoint, e.g. ``agents.training.train``)."""
+    from agents.pipeline import DRIVER
 
-
-def _is_driver(folder: Path) -> bool:
-    return (folder / "policy.pt").is_file() and (folder / "config.json").is_file()
+    return DRIVER, "best"
 
 
 def run_driver_folder(run: Path) -> Path | None:
-    """The driver folder of a run folder (:data:`RUN_DRIVERS`, the first that holds a driver), or None."""
-    return next((run / name for name in RUN_DRIVERS if _is_driver(run / name)), None)
+    """The driver folder of a run folder (:func:`run_drivers`, the first that holds a driver), or None."""
+    return next((run / name for name in run_drivers()
+                 if (run / name / "policy.pt").is_file() and (run / name / "config.json").is_file()), None)
 
 
 def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
-    """``run:<name>``: the driver of ``runs/<name>/`` (:data:`RUN_DRIVERS`), in its own cell only."""
-    found = run_driver_folder(Path(runs_dir) / name)
-    if found is None:
+    """``run:<name>``: the driver of ``runs/<name>/`` (:func:`run_driver_folder`), in its own cell only."""
+    folder = run_driver_folder(Path(runs_dir) / name)
+    if folder is None:
         raise DriverSpecError(f"run:{name}: no driver in {Path(runs_dir) / name}/ (expected "
-                              f"{' or '.join(f'{n}/' for n in RUN_DRIVERS)} with policy.pt and config.json)")
-    folder = found
+                              f"{' or '.join(f'{n}/' for n in run_drivers())} with policy.pt and config.json)")
     cell = run_cell(folder)
 
     def make(tyre: int, layout: str) -> Driver:
