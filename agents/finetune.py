@@ -39,7 +39,7 @@ import numpy as np
 from uturn_env import RANDOM_START
 from uturn_env.backend import NUMPY
 from uturn_env.dynamics import SS
-from uturn_env.episode import FINISHED, edge_distance
+from uturn_env.episode import FINISHED, RUNNING, edge_distance
 from uturn_env.files import write_atomic
 from uturn_env.params import Perturbation
 from uturn_env.robustness import ENVELOPE, Case, Envelope
@@ -155,23 +155,23 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
     nearest = np.full(p * k, np.inf)  # [m] smallest edge distance of each run before its end
     if batched is None:
         batched = BatchedActor(actor.split(thetas))  # once per population, not per step
-    while active.any():  # the env truncates every run at max_episode_steps
+    while active.any():  # every run ends by max_episode_steps at the latest
         seen = obs.astype(np.float64)
-        if noise is not None:
+        if noise is not None:  # drawn for every car, ended or not: the same noise stream whatever ends when
             seen = seen + noise.normal(0.0, obs_noise, seen.shape)
-        act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)
-        obs, _, terminated, truncated, info = vec.step(act)
-        ended = active & (terminated | truncated)
+        act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)  # every car: the same arithmetic per row
+        cars = np.flatnonzero(active)  # only the running cars are stepped (UTurnVectorEnv.step_cars)
+        obs[cars], code, times, state = vec.step_cars(act[cars], cars)
+        ended = (code != RUNNING) | (vec.steps[cars] >= vec.max_episode_steps)
         if edge_margin > 0.0 or nearest_out is not None:
-            edge = edge_distance(list(info["state"].T), vec.model, vec.road, NUMPY)
-            nearest = np.where(active & ~ended, np.minimum(nearest, edge), nearest)
-        ok = ended & (info["termination"] == FINISHED)
-        cost[ok] = info["manoeuvre_time"][ok] + edge_weight * np.maximum(edge_margin - nearest[ok], 0.0)
+            edge = edge_distance(list(state.T), vec.model, vec.road, NUMPY)
+            nearest[cars] = np.where(ended, nearest[cars], np.minimum(nearest[cars], edge))
+        ok = ended & (code == FINISHED)
+        cost[cars[ok]] = times[ok] + edge_weight * np.maximum(edge_margin - nearest[cars[ok]], 0.0)
         failed = ended & ~ok
-        covered = np.clip(info["state"][failed, SS] / vec.road.length, 0.0, 1.0)
-        cost[failed] = UNFINISHED_COST - 10.0 * covered
-        finished |= ok
-        active &= ~ended
+        cost[cars[failed]] = UNFINISHED_COST - 10.0 * np.clip(state[failed, SS] / vec.road.length, 0.0, 1.0)
+        finished[cars[ok]] = True
+        active[cars[ended]] = False
     if nearest_out is not None:
         nearest_out[...] = nearest.reshape(p, k)
     return cost.reshape(p, k), finished.reshape(p, k)

@@ -40,14 +40,32 @@ def optimum_time(tyre: int, layout: str) -> float | None:
 
 
 class PolicyDriver:
-    """A deterministic SB3 policy (or model: anything with ``predict``) as a driver ``obs -> action``, float32."""
+    """A deterministic SB3 policy (or model: anything with ``predict``) as a driver ``obs -> action``, float32.
+
+    A SAC policy (or model) without gSDE is driven through its actor's own layers, the steps of SB3's
+    ``predict(obs, deterministic=True)`` without its per-call bookkeeping (mode switch, input checks): the same
+    tensors and operations, so the same bits, in a fraction of the time (tests/test_agents.py compares the two)."""
 
     def __init__(self, policy: Any) -> None:
+        from gymnasium import spaces
+        from stable_baselines3.sac.policies import SACPolicy
+
         self.policy = policy
+        inner = getattr(policy, "policy", policy)
+        self._sac = (inner if isinstance(inner, SACPolicy) and not inner.actor.use_sde and inner.squash_output
+                     and isinstance(inner.action_space, spaces.Box) else None)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action, _ = self.policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
-        return np.asarray(action, dtype=np.float32)
+        if self._sac is None:
+            action, _ = self.policy.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
+            return np.asarray(action, dtype=np.float32)
+        policy, actor = self._sac, self._sac.actor
+        batch = np.array(obs, dtype=np.float32).reshape((-1, *tuple(policy.observation_space.shape or ())))
+        with torch.no_grad():
+            features = actor.extract_features(torch.as_tensor(batch, device=policy.device), actor.features_extractor)
+            mean = torch.tanh(actor.mu(actor.latent_pi(features)))
+        action = policy.unscale_action(mean.cpu().numpy().reshape((-1, *tuple(policy.action_space.shape or ()))))
+        return np.asarray(action.squeeze(axis=0) if np.ndim(obs) == 1 else action, dtype=np.float32)
 
 
 def evaluate(driver: Any, config: TrainConfig, starts: int, cases: Sequence[Case] | None = None,

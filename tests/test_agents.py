@@ -254,6 +254,35 @@ def test_every_cell_ships_both_pure_rl_driver_families():
     assert SHIPPED == list(CELLS) and SHIPPED_ES == list(CELLS)
 
 
+def test_policy_driver_gives_the_bits_of_sb3_predict():
+    from agents.training import PolicyDriver
+
+    class Model:  # a model object, as eval.drivers passes: the same lean path through its .policy
+        def __init__(self, policy):
+            self.policy = policy
+
+        def predict(self, obs, deterministic=False):
+            return self.policy.predict(obs, deterministic=deterministic)
+
+    rng = np.random.default_rng(5)
+    for variant in ("sac", "sac-es"):
+        policy = agents.load(2, "rwd", variant=variant).policy
+        for drive in (PolicyDriver(policy), PolicyDriver(Model(policy))):
+            assert drive._sac is policy  # the lean path, not predict
+            for obs in rng.normal(0.0, 2.0, (300, 27)).astype(np.float32):
+                expected, _ = policy.predict(obs, deterministic=True)
+                got = drive(obs)
+                assert got.dtype == np.float32 and got.shape == (2,)
+                np.testing.assert_array_equal(got, np.asarray(expected, dtype=np.float32))
+
+    class Constant:  # anything else with predict is driven through it
+        def predict(self, obs, deterministic=False):
+            return np.array([0.25, -0.5]), None
+
+    assert PolicyDriver(Constant())._sac is None
+    np.testing.assert_array_equal(PolicyDriver(Constant())(np.zeros(27)), np.array([0.25, -0.5], np.float32))
+
+
 def test_batched_actor_is_the_sac_actor_and_the_batched_costs_are_the_single_env_times():
     import torch
 

@@ -68,6 +68,44 @@ def test_batched_equals_single_through_a_finish():
     np.testing.assert_allclose(vinfo["exit_speed"], info["exit_speed"], atol=1e-10)
 
 
+def test_step_cars_is_the_full_step_of_those_cars_and_leaves_the_others():
+    # the reference: the same cars through the full step of a second batch (and the single env's finish time)
+    n = 4
+    driver = PathFollower(tyre=3)
+    full, lean = (UTurnVectorEnv(num_envs=n, tyre=3, layout="fwd") for _ in range(2))
+    full.reset(seed=[2, 3, 4, 5], options=RANDOM_START)
+    obs, _ = lean.reset(seed=[2, 3, 4, 5], options=RANDOM_START)
+    cars, parked = np.array([0, 2, 3]), lean.states[1].copy()
+    ended_at = {}
+    for step in range(400):
+        actions = np.stack([driver(o) for o in obs])
+        fobs, _, fterm, _, finfo = full.step(actions)
+        run = np.array([c for c in cars if c not in ended_at])
+        if not len(run):
+            break
+        obs[run], code, times, state = lean.step_cars(actions[run], run)
+        np.testing.assert_array_equal(state, finfo["state"][run])
+        np.testing.assert_array_equal(lean.states[run], finfo["state"][run])
+        for j, c in enumerate(run):
+            if code[j] != 0:
+                ended_at[c] = step
+                assert fterm[c] and code[j] == finfo["termination"][c]
+                assert TERMINATION_NAMES[code[j]] == "finished" and times[j] == finfo["manoeuvre_time"][c]
+            else:
+                np.testing.assert_array_equal(obs[c], fobs[c])
+        np.testing.assert_array_equal(lean.states[1], parked)  # not stepped
+    assert sorted(ended_at) == [0, 2, 3] and lean.steps[1] == 0
+    env = UTurnEnv(3, "fwd")
+    o, _ = env.reset(seed=2, options=RANDOM_START)
+    while True:
+        o, _, term, _, info = env.step(driver(o))
+        if term:
+            break
+    assert lean.time[0] == pytest.approx(info["manoeuvre_time"], abs=1e-10)
+    with pytest.raises(ValueError, match=r"shape \(2, 2\)"):
+        lean.step_cars(np.zeros((3, 2)), np.array([0, 1]))
+
+
 def test_next_step_autoreset():
     venv = gym.make_vec("uturn_env:UTurn-v0", num_envs=2, max_episode_steps=3)
     venv.reset(seed=0)

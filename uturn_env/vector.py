@@ -159,6 +159,25 @@ class UTurnVectorEnv(VectorEnv):
             info["_final_info"] = done.copy()
         return self._observation(fresh=len(ended) > 0), reward, terminated, truncated, info
 
+    def step_cars(self, actions: Any, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A lean control step of the cars ``cars`` (an index array) alone, for population rollouts that only need
+        each run's end: per car the same arithmetic as :meth:`step`, but no rewards, no ``info`` and no autoreset;
+        the other cars keep their state, a car that ended stays where it ended (call :meth:`reset` before
+        :meth:`step` again). ``actions`` (len(cars), 2) as for :meth:`step`. Returns the stepped cars'
+        observations (float32, as :meth:`step` reports them), termination codes (int64; a car past
+        ``max_episode_steps`` still running keeps ``episode.RUNNING``, see :attr:`steps`), times [s] (the
+        manoeuvre time of a car that finished in this step) and states (n, 14)."""
+        cars = np.asarray(cars, dtype=np.int64)
+        a = check_actions(actions, len(cars))
+        before = self._z[cars]
+        after, obs = np.empty_like(before), np.empty((len(cars), episode.OBSERVATION_SIZE))
+        code, frac = np.empty(len(cars)), np.empty(len(cars))
+        self.integrator.control(before, a, after, obs, code, frac)
+        self._z[cars] = after
+        self.time[cars] += frac * self.control_period
+        self.steps[cars] += 1
+        return obs.astype(np.float32), code.astype(np.int64), self.time[cars], after[:, :N_STATES]
+
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
         # all start rows first: a start off the road (ValueError) leaves every car as it was
