@@ -161,8 +161,8 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
             seen = seen + noise.normal(0.0, obs_noise, seen.shape)
         act = batched(seen.reshape(p, k, -1)).reshape(p * k, -1)  # every car: the same arithmetic per row
         cars = np.flatnonzero(active)  # only the running cars are stepped (UTurnVectorEnv.step_cars)
-        obs[cars], code, times, state = vec.step_cars(act[cars], cars)
-        ended = (code != RUNNING) | (vec.steps[cars] >= vec.max_episode_steps)
+        obs[cars], code, times, state, truncated = vec.step_cars(act[cars], cars)
+        ended = (code != RUNNING) | truncated
         if edge_margin > 0.0 or nearest_out is not None:
             edge = edge_distance(list(state.T), vec.model, vec.road, NUMPY)
             nearest[cars] = np.where(ended, nearest[cars], np.minimum(nearest[cars], edge))

@@ -83,7 +83,8 @@ def test_step_cars_is_the_full_step_of_those_cars_and_leaves_the_others():
         run = np.array([c for c in cars if c not in ended_at])
         if not len(run):
             break
-        obs[run], code, times, state = lean.step_cars(actions[run], run)
+        obs[run], code, times, state, truncated = lean.step_cars(actions[run], run)
+        assert not truncated.any()
         np.testing.assert_array_equal(state, finfo["state"][run])
         np.testing.assert_array_equal(lean.states[run], finfo["state"][run])
         for j, c in enumerate(run):
@@ -104,6 +105,20 @@ def test_step_cars_is_the_full_step_of_those_cars_and_leaves_the_others():
     assert lean.time[0] == pytest.approx(info["manoeuvre_time"], abs=1e-10)
     with pytest.raises(ValueError, match=r"shape \(2, 2\)"):
         lean.step_cars(np.zeros((3, 2)), np.array([0, 1]))
+
+
+def test_step_cars_truncates_as_step_does():
+    # max_episode_steps 3: the full step's truncated flags are the reference, step by step
+    full, lean = (UTurnVectorEnv(num_envs=3, tyre=3, layout="fwd", max_episode_steps=3) for _ in range(2))
+    full.reset(seed=[2, 3, 4], options=RANDOM_START)
+    lean.reset(seed=[2, 3, 4], options=RANDOM_START)
+    cars = np.array([0, 2])
+    for _ in range(3):
+        _, _, fterm, ftrunc, _ = full.step(np.zeros((3, 2)))
+        _, code, _, _, truncated = lean.step_cars(np.zeros((2, 2)), cars)
+        np.testing.assert_array_equal(truncated, ftrunc[cars])
+        assert not fterm.any() and (code == 0).all()
+    assert truncated.all()
 
 
 def test_next_step_autoreset():

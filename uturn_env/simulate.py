@@ -335,14 +335,20 @@ class Integrator:
         return out
 
     def control(self, z: np.ndarray, actions: np.ndarray, z_out: np.ndarray, obs: np.ndarray, code: np.ndarray,
-                frac: np.ndarray) -> None:
+                frac: np.ndarray, rows: int | None = None) -> None:
         """One env control step for N cars, into the given arrays: z (N, 16), actions (N, 2) in [-1, 1] (clipped),
         z_out (N, 16), obs (N, 27) float64, code (N,) float64 termination codes, frac (N,) finish fractions.
-        All arrays float64 and C-contiguous."""
+        All arrays float64 and C-contiguous. With ``rows`` only the first ``rows`` cars of each array are stepped
+        (the rest untouched): a batch of changing size in buffers allocated once, whose addresses stay cached."""
+        if rows is not None:
+            if not 0 <= rows <= z.shape[0]:
+                raise ValueError(f"rows must be in [0, {z.shape[0]}], got {rows!r}")
+            if self._lib is None:
+                z, actions, z_out, obs, code, frac = (x[:rows] for x in (z, actions, z_out, obs, code, frac))
         if self._lib is not None:
             addr = self._address
-            failed = self._lib.uturn_control(z.shape[0], self.substeps, addr(z), addr(actions), addr(z_out),
-                                             addr(obs), addr(code), addr(frac))
+            failed = self._lib.uturn_control(z.shape[0] if rows is None else rows, self.substeps, addr(z),
+                                             addr(actions), addr(z_out), addr(obs), addr(code), addr(frac))
             if failed:  # pragma: no cover
                 raise RuntimeError("the compiled model reported an evaluation failure")
             return

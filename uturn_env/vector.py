@@ -75,6 +75,7 @@ class UTurnVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(n, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(n)]
         self._options: dict[str, Any] | None = None
+        self._lean: tuple[np.ndarray, ...] | None = None  # step_cars' buffers, made at its first call
 
     # ------------------------------------------------------------------ API
     @property
@@ -110,19 +111,15 @@ class UTurnVectorEnv(VectorEnv):
         self.integrator.control(before, a, self._next, self._obs, self._code, self._frac)
         self._z, self._next = self._next, self._z
         z = self._z
-        code = self._code.astype(np.int64)
+        code, truncated = self._advance(self._code, self._frac, slice(None))
         finished = code == episode.FINISHED
         frac = self._frac
-        elapsed = frac * self.control_period
-        self.time += elapsed
-        self.steps += 1
         tpl = self._template
         reward_time, reward_progress, reward_penalty = episode.step_reward(
             before[:, SS], z[:, SS], code, frac, self.control_period, self.road, tpl.progress_weight,
             tpl.reference_speed, tpl.crash_penalty, NUMPY)
         reward = reward_time + reward_progress + reward_penalty
         terminated = code != episode.RUNNING
-        truncated = ~terminated & (self.steps >= self.max_episode_steps)
 
         info = self._info()
         info.update(reward_time=reward_time, reward_progress=reward_progress, reward_penalty=reward_penalty,
@@ -159,24 +156,38 @@ class UTurnVectorEnv(VectorEnv):
             info["_final_info"] = done.copy()
         return self._observation(fresh=len(ended) > 0), reward, terminated, truncated, info
 
-    def step_cars(self, actions: Any, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def step_cars(self, actions: Any, cars: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
         """A lean control step of the cars ``cars`` (an index array) alone, for population rollouts that only need
         each run's end: per car the same arithmetic as :meth:`step`, but no rewards, no ``info`` and no autoreset;
         the other cars keep their state, a car that ended stays where it ended (call :meth:`reset` before
         :meth:`step` again). ``actions`` (len(cars), 2) as for :meth:`step`. Returns the stepped cars'
-        observations (float32, as :meth:`step` reports them), termination codes (int64; a car past
-        ``max_episode_steps`` still running keeps ``episode.RUNNING``, see :attr:`steps`), times [s] (the
-        manoeuvre time of a car that finished in this step) and states (n, 14)."""
+        observations (float32, as :meth:`step` reports them), termination codes (int64), times [s] (the
+        manoeuvre time of a car that finished in this step), states (n, 14) and truncation flags (still running
+        at ``max_episode_steps``: :meth:`step`'s ``truncated``)."""
         cars = np.asarray(cars, dtype=np.int64)
         a = check_actions(actions, len(cars))
-        before = self._z[cars]
-        after, obs = np.empty_like(before), np.empty((len(cars), episode.OBSERVATION_SIZE))
-        code, frac = np.empty(len(cars)), np.empty(len(cars))
-        self.integrator.control(before, a, after, obs, code, frac)
-        self._z[cars] = after
+        n = len(cars)
+        if self._lean is None:  # buffers of the whole batch, used for their first n rows (addresses stay cached)
+            self._lean = (np.empty((self.num_envs, N_SIM)), np.empty((self.num_envs, 2)),
+                          np.empty((self.num_envs, N_SIM)), np.empty((self.num_envs, episode.OBSERVATION_SIZE)),
+                          np.empty(self.num_envs), np.empty(self.num_envs))
+        before, acts, after, obs, code, frac = self._lean
+        np.take(self._z, cars, axis=0, out=before[:n])
+        acts[:n] = a
+        self.integrator.control(before, acts, after, obs, code, frac, rows=n)
+        self._z[cars] = after[:n]
+        codes, truncated = self._advance(code[:n], frac[:n], cars)
+        return obs[:n].astype(np.float32), codes, self.time[cars], after[:n, :N_STATES].copy(), truncated
+
+    def _advance(self, code: np.ndarray, frac: np.ndarray, cars: Any) -> tuple[np.ndarray, np.ndarray]:
+        """After the control step of the cars ``cars`` (an index array, or ``slice(None)`` for all): their clocks and
+        step counts move on; returns their termination codes (int64) and truncation flags (the one home of the
+        truncation rule: still running at ``max_episode_steps``)."""
         self.time[cars] += frac * self.control_period
         self.steps[cars] += 1
-        return obs.astype(np.float32), code.astype(np.int64), self.time[cars], after[:, :N_STATES]
+        codes = code.astype(np.int64)
+        return codes, (codes == episode.RUNNING) & (self.steps[cars] >= self.max_episode_steps)
 
     # ------------------------------------------------------------------ helpers
     def _reset_cars(self, index: np.ndarray | list[int]) -> None:
