@@ -130,8 +130,8 @@ class BatchedActor:
             for i, (w, b) in enumerate(self.weights):
                 h = torch.baddbmm(b, h, w)
                 if i < len(self.weights) - 1:
-                    h = torch.relu(h)
-            return torch.tanh(h).numpy()
+                    h.relu_()  # in place: the same bits, without a new tensor per layer and step
+            return h.tanh_().numpy()
 
 
 def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray, seeds: list[int],
