@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -17,10 +18,12 @@ import numpy as np
 import uturn_env  # noqa: F401 - registers UTurn-v0
 
 
-def time_single(env_id: str, steps: int, **kwargs: object) -> float:
+def time_single(env_id: str, steps: int, **kwargs: Any) -> float:
     env = gym.make(env_id, **kwargs)
     env.reset(seed=0)
-    actions = np.random.default_rng(0).uniform(-1, 1, (steps, *env.action_space.shape)).astype(np.float32)
+    shape = env.action_space.shape
+    assert shape is not None  # a Box action space
+    actions = np.random.default_rng(0).uniform(-1, 1, (steps, *shape)).astype(np.float32)
     if env_id.startswith("UTurn"):
         actions[:, 1] = 0.2  # keep the car running (a crash would add resets to the timing)
         actions[:, 0] *= 0.05

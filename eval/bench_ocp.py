@@ -89,7 +89,7 @@ def _fatrop_build(original: Any) -> Any:
             captured["nlp"] = nlp
             return None  # the IPOPT solver is not built
 
-        ca.nlpsol = capture
+        ca.nlpsol = capture  # type: ignore[assignment]
         try:
             built = original(road, limits, guards, edges, degree, kind, rate_penalty, options, verbose)
         finally:

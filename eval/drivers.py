@@ -307,7 +307,8 @@ def _as_factory(obj: Any, spec: str) -> Factory | None:
     if len(required) == 2 and all(p in positional for p in required):
         return lambda tyre, layout: obj(tyre, layout)
     if inspect.isclass(obj) and not required:
-        return lambda tyre, layout: obj()
+        cls: Any = obj  # a class with a constructor of no arguments: an instance per cell
+        return lambda tyre, layout: cls()
     if not inspect.isclass(obj) and len(positional) >= 1 and len(required) <= 1:
         return None
     raise DriverSpecError(f"--driver {spec!r}: {obj!r} must take one argument (obs -> action) or (tyre, layout) "

@@ -31,7 +31,7 @@ COLOURS = {"awd": "tab:green", "fwd": "tab:blue", "rwd": "tab:red"}
 
 def lateral_slips(result: ocp.OCPResult) -> tuple[np.ndarray, np.ndarray]:
     """Practical lateral slips (lambda_R, lambda_F) [rad] along the solution."""
-    model = make_model(result.tyre, result.layout)
+    model = make_model(int(result.tyre), result.layout)
     x = [result.states[:, i] for i in range(result.states.shape[1])]
     vx_r, vy_r, vx_f, vy_f = wheel_velocities(x, result.steer, model, NUMPY)
     _, lam_r = practical_slips(vx_r, vy_r, vx_r, NUMPY)

@@ -188,7 +188,7 @@ def robustness_runs(driver: Any, tyre: int, layout: str, cases: Sequence[Case],
                     control_period: float | None = None) -> list[Episode]:
     """Drive every case of a robustness set (the driver is not told which), at the env's control period unless
     ``control_period`` [s] is given."""
-    kwargs = {} if control_period is None else {"control_period": control_period}
+    kwargs: dict[str, Any] = {} if control_period is None else {"control_period": control_period}
     return [_run(case.env(tyre, layout, **kwargs), driver, case.seed, case.options) for case in cases]
 
 
@@ -392,8 +392,9 @@ def kept_cells(out: Path, evaluated: Sequence[tuple[int, str]]) -> list[CellResu
     path = Path(out) / "leaderboard.json"
     if not path.exists():
         return []
-    rows = [Row(**{k: (math.nan if v is None else v) for k, v in r.items()})
-            for r in json.loads(path.read_text())["rows"]]
+    saved: list[dict[str, Any]] = json.loads(path.read_text())["rows"]
+    rows = [Row(**{k: (math.nan if v is None else v) for k, v in r.items()})  # type: ignore[arg-type]
+            for r in saved]  # the fields of Row, as saved (None for NaN)
     cells = sorted({(r.tyre, r.layout) for r in rows} - set(evaluated), key=CELLS.index)
     return [CellResult(t, lay, load_optimum(t, lay), [r for r in rows if (r.tyre, r.layout) == (t, lay)], {})
             for t, lay in cells]

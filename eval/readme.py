@@ -61,7 +61,10 @@ SOURCES: dict[str, tuple[str, str | None]] = {
 
 def _block(name: str) -> Callable[[Path], str]:
     file, heading = SOURCES[name]
-    return lambda results=RESULTS: _section(results / file, heading)
+
+    def block(results: Path = RESULTS) -> str:
+        return _section(results / file, heading)
+    return block
 
 
 def _paragraph(path: Path, heading: str) -> str:
@@ -79,12 +82,24 @@ def _paragraph(path: Path, heading: str) -> str:
 
 
 BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURCES}
-#: The env benchmark (``python -m eval.bench_env``), its plain-text report as it is.
-BLOCKS["bench_env"] = lambda results=RESULTS: (
-    f"```\n{(results / 'bench_env.txt').read_text().strip()}\n```" if (results / "bench_env.txt").exists()
-    else _missing(results / "bench_env.txt"))
-#: The mesh-convergence result of results/table4.md (``python -m eval.solve_ocp --mesh-check``): its sentences only.
-BLOCKS["mesh"] = lambda results=RESULTS: _paragraph(results / "table4.md", MESH_SECTION)
+
+
+def _bench_env(results: Path = RESULTS) -> str:
+    """The env benchmark (``python -m eval.bench_env``), its plain-text report as it is."""
+    path = results / "bench_env.txt"
+    return f"```\n{path.read_text().strip()}\n```" if path.exists() else _missing(path)
+
+
+BLOCKS["bench_env"] = _bench_env
+
+
+def _mesh(results: Path = RESULTS) -> str:
+    """The mesh-convergence result of results/table4.md (``python -m eval.solve_ocp --mesh-check``): its sentences
+    only."""
+    return _paragraph(results / "table4.md", MESH_SECTION)
+
+
+BLOCKS["mesh"] = _mesh
 
 
 def _pattern(name: str) -> re.Pattern[str]:

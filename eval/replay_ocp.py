@@ -25,7 +25,7 @@ WINDOWS = (1.0, 2.0, 3.0)  # [s]
 
 def replay(result: ocp.OCPResult, max_steps: int = 400) -> dict:
     """Drive the env with the ReplayDriver; return the time histories and the outcome."""
-    env = UTurnEnv(result.tyre, result.layout, progress_weight=0.0)
+    env = UTurnEnv(int(result.tyre), result.layout, progress_weight=0.0)
     driver = ocp.ReplayDriver(result, control_period=env.control_period, limits=env.model.limits)
     obs, info = env.reset()
     driver.reset()
