@@ -16,6 +16,10 @@ seed spread. The verdict, also the exit status:
 - 1 ``outside the seed spread``: other weights and a gap outside it, or a nominal run that did not finish;
 - 2 ``no seed spread``: other weights, and the seed table has no finished row of the cell at that budget.
 
+A run of a command that the seed table already holds (e.g. ``--seed 2``, whose driver is not the shipped one)
+is also set against that row: ``seed_run_gap_pct`` is the gap the table recorded for the same cell, command and ES
+budget (None where it has no such row), so a re-run shows whether it made that run again.
+
 ``--out results`` also records the comparison (``results/reproduction.{json,md}``, one row per cell and command).
 """
 
@@ -63,6 +67,9 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     spread = sorted(float(r["gap_pct"]) for r in seed_rows
                     if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("finished")
                     and r.get("es_iterations") == budget)
+    same_command = [float(r["gap_pct"]) for r in seed_rows
+                    if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("command") == run.get("command")
+                    and r.get("es_iterations") == budget]
     gap = nominal_gap(run)
     same = weights_digest(run_driver) == weights_digest(shipped)
     if same:
@@ -78,7 +85,8 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
                 for name, version in (run.get("packages") or {}).items()}
     return {"tyre": tyre, "layout": layout, "verdict": verdict, "same_weights": same, "gap_pct": gap,
             "shipped_gap_pct": nominal_gap(ship), "spread": [spread[0], spread[-1]] if spread else None,
-            "spread_runs": len(spread), "es_iterations": budget, "shipped_es_iterations": es_budget(ship),
+            "spread_runs": len(spread), "seed_run_gap_pct": same_command[0] if same_command else None,
+            "es_iterations": budget, "shipped_es_iterations": es_budget(ship),
             "command": run.get("command"), "shipped_command": ship.get("command"),
             "cpu_seconds": run.get("cpu_seconds"), "shipped_cpu_seconds": ship.get("cpu_seconds"),
             "git_commit": run.get("git_commit"), "shipped_git_commit": ship.get("git_commit"),
@@ -110,6 +118,9 @@ def report(c: dict[str, Any]) -> str:
     if c["spread"] is not None:
         lines.append(f"  seed spread of the cell at {c['es_iterations']} ES iterations: {_pct(c['spread'][0])} .. "
                      f"{_pct(c['spread'][1])} ({c['spread_runs']} runs of the seed table)")
+    if c.get("seed_run_gap_pct") is not None:
+        lines.append(f"  the seed table's run of the same command: gap {_pct(c['seed_run_gap_pct'])} "
+                     f"({'the same' if c['seed_run_gap_pct'] == c['gap_pct'] else 'another'})")
     if not c["shipped_packages_recorded"]:
         lines.append("  packages: the shipped driver's meta.json records none")
     for name, (mine, theirs) in c["other_packages"].items():
@@ -134,12 +145,15 @@ def write_tables(result: dict[str, Any], out: Path) -> None:
              "Written by `python -m eval.reproduce RUN --out results`: a run of the one command (RUN, e.g. made on a "
              "fresh clone in a fresh venv) against the shipped default driver of its cell. Same weights: sha256 of "
              "`policy.pt`. Seed spread: min .. max gap of the cell's finished runs in the seed table "
-             "(`results/seeds.json`) at the run's ES budget. Gaps as the pipeline's nominal evaluation recorded "
-             "them (`meta.json`).", "",
+             "(`results/seeds.json`) at the run's ES budget; seed-table run: the gap that table recorded for the same "
+             "command (a run of another seed than the shipped one is set against its own row). Gaps as the "
+             "pipeline's nominal evaluation recorded them (`meta.json`).", "",
              "| cell | command | commit (run / shipped) | packages (run / shipped) | ES iterations | CPU-min (run / "
-             "shipped) | weights | gap run [%] | gap shipped [%] | seed spread [%] | verdict |",
-             "|---|---|---|---|---:|---|---|---:|---:|---|---|"]
+             "shipped) | weights | gap run [%] | gap shipped [%] | seed-table run [%] | seed spread [%] | verdict |",
+             "|---|---|---|---|---:|---|---|---:|---:|---:|---|---|"]
     for r in rows:
+        seed_run = r.get("seed_run_gap_pct")  # rows written before it was recorded have none
+        seed_run_text = "-" if seed_run is None else _number(seed_run)
         spread = "-" if r["spread"] is None else f"{_number(r['spread'][0])} .. {_number(r['spread'][1])}"
         minutes = " / ".join("-" if v is None else f"{v / 60:.1f}"
                              for v in (r["cpu_seconds"], r["shipped_cpu_seconds"]))
@@ -149,7 +163,7 @@ def write_tables(result: dict[str, Any], out: Path) -> None:
         lines.append(f"| {r['tyre']}-{r['layout']} | `{r['command']}` | {str(r['git_commit'])[:7]} / "
                      f"{str(r['shipped_git_commit'])[:7]} | {packages} | {r['es_iterations']} | {minutes} | "
                      f"{'same' if r['same_weights'] else 'different'} | {_number(r['gap_pct'])} | "
-                     f"{_number(r['shipped_gap_pct'])} | {spread} | {r['verdict']} |")
+                     f"{_number(r['shipped_gap_pct'])} | {seed_run_text} | {spread} | {r['verdict']} |")
     write_atomic(Path(out) / f"{TABLE}.md", "\n".join(lines) + "\n")
 
 

@@ -89,3 +89,28 @@ def test_a_driver_without_its_run_settings_is_named(run):
     path.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="records no run settings"):
         reproduce.main([str(run)])
+
+
+def test_a_run_of_a_seed_table_command_is_set_against_that_row(run, tmp_path):
+    path = run / "driver" / "meta.json"
+    meta = json.loads(path.read_text())
+    meta["command"] += " --seed 2"
+    path.write_text(json.dumps(meta))
+    _other_weights(run)
+    _set_gap(run, 2.5)
+    rows = _rows(1.0, 2.5, 4.0)
+    for r in rows:
+        r["command"] = "python train.py --tyre 4 --layout awd" + (f" --seed {r['seed']}" if r["seed"] else "")
+    rows[1]["gap_pct"] = 2.25  # the seed-1 row: another command
+    out = tmp_path / "results"
+    seeds = tmp_path / "seeds.json"
+    seeds.write_text(json.dumps(rows))
+    reproduce.main([str(run), "--seeds", str(seeds), "--out", str(out)])
+    (row,) = json.loads((out / "reproduction.json").read_text())
+    assert row["seed_run_gap_pct"] == 4.0  # the seed-2 row, not the seed-0 or seed-1 one
+    assert "| +4.00 |" in (out / "reproduction.md").read_text()
+    rows[2]["es_iterations"] = 2500  # the same command at another ES budget is another run
+    seeds.write_text(json.dumps(rows))
+    reproduce.main([str(run), "--seeds", str(seeds), "--out", str(out)])
+    (row,) = json.loads((out / "reproduction.json").read_text())
+    assert row["seed_run_gap_pct"] is None
