@@ -40,6 +40,7 @@ import statistics
 import subprocess
 import time
 from dataclasses import asdict, dataclass, fields, replace
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +134,11 @@ def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | N
             + (selection.flags() if selection else "") + config_flags(sac, es))
 
 
+@cache
 def git_commit() -> str | None:
+    """The commit of the checkout (``-dirty`` with uncommitted changes to tracked files), read once per process:
+    :func:`run` reads it when it starts, so a driver records the code its process loaded even where the checkout
+    moved on while it trained (a later commit would otherwise be named for a run of the earlier one)."""
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
                              cwd=Path(__file__).resolve().parent)
@@ -185,6 +190,7 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
     selection = selection or Selection()
     selection.check(es if stages == STAGES and source is None else None)
     _check_folder(run_dir, stages, source, resume)
+    git_commit()  # the code this process runs, before the checkout can move on
     if stages != STAGES or source is not None:
         return _run_one(sac, es, Path(run_dir), stages=stages, source=source, resume=resume, progress=progress,
                         log=log, command=None)

@@ -336,3 +336,34 @@ def test_bad_candidate_settings_are_clear_errors(tmp_path):
     bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--stage", "sac",
                 "--candidates", "3")
     assert bad.returncode == 2 and "needs the whole pipeline" in bad.stderr
+
+
+def test_the_driver_records_the_commit_its_run_started_on(tmp_path, monkeypatch):
+    """A checkout that moves on while a run trains must not lend the run its later commit."""
+    from agents import cli, pipeline
+
+    real_run = subprocess.run
+    checkout = {"head": "a" * 40}
+
+    def fake_run(cmd, *args, **kwargs):
+        if cmd[:1] == ["git"]:  # rev-parse HEAD, status --porcelain: a clean checkout at checkout["head"]
+            out = checkout["head"] + "\n" if "rev-parse" in cmd else ""
+            return subprocess.CompletedProcess(cmd, 0, stdout=out, stderr="")
+        return real_run(cmd, *args, **kwargs)
+
+    real_one = pipeline._run_one
+
+    def moved_on(*args, **kwargs):
+        checkout["head"] = "b" * 40  # a commit lands while the stages run
+        return real_one(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline.subprocess, "run", fake_run)
+    monkeypatch.setattr(pipeline, "_run_one", moved_on)
+    pipeline.git_commit.cache_clear()
+    try:
+        out = tmp_path / "run"
+        assert cli.main(["--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES, *ONE,
+                         "--no-progress"]) in (0, None)
+    finally:
+        pipeline.git_commit.cache_clear()
+    assert json.loads((out / "driver" / "meta.json").read_text())["git_commit"] == "a" * 40
