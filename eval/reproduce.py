@@ -64,12 +64,10 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     run, ship = _meta(run_driver), _meta(shipped)
     tyre, layout = _cell(run, run_driver)
     budget = es_budget(run)
-    spread = sorted(float(r["gap_pct"]) for r in seed_rows
-                    if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("finished")
-                    and r.get("es_iterations") == budget)
-    same_command = [float(r["gap_pct"]) for r in seed_rows
-                    if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("command") == run.get("command")
-                    and r.get("es_iterations") == budget]
+    cell_rows = [r for r in seed_rows
+                 if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("es_iterations") == budget]
+    spread = sorted(float(r["gap_pct"]) for r in cell_rows if r.get("finished"))
+    same_command = [float(r["gap_pct"]) for r in cell_rows if r.get("command") == run.get("command")]
     gap = nominal_gap(run)
     same = weights_digest(run_driver) == weights_digest(shipped)
     if same:
