@@ -43,6 +43,8 @@ from uturn_env.episode import FINISHED, RUNNING, edge_distance
 from uturn_env.files import write_atomic
 from uturn_env.params import Perturbation
 from uturn_env.robustness import ENVELOPE, Case, Envelope
+from uturn_env.simd import TRIGS
+from uturn_env.simulate import DEFAULT_TRIG
 from uturn_env.vector import UTurnVectorEnv
 
 from .config import TrainConfig, cpu_time, repo_relative
@@ -229,7 +231,10 @@ class ESConfig:
     stay off by default (README findings: ``--es-iterations 4800 --es-decay-iterations 800`` came nearer the optimum
     in every cell where it kept another actor, but the drivers of several cells left the road in runs of the
     robustness set and the envelope draw that the 4000-iteration drivers finished, 100 confirmation cases or
-    not)."""
+    not). ``rollout_trig`` is how the population rollouts' env computes sin, cos and atan (``trig`` of
+    :class:`uturn_env.UTurnEnv`): "libm" (the default; the bits of the shipped drivers) or "vector" (the SIMD
+    routines, within 2 ulp; the rollouts about a third cheaper, results/bench_env.txt). The evaluations that keep an
+    actor always run in the default env."""
 
     iterations: int = 4000
     population: int = 48
@@ -260,6 +265,7 @@ class ESConfig:
     lr_final: float = 1.0
     sigma_final: float = 0.5
     decay_confirm_cases: int = 0
+    rollout_trig: str = DEFAULT_TRIG
 
     def check(self) -> None:
         for name in ("iterations", "population", "starts", "eval_every", "eval_starts", "model_pool",
@@ -300,6 +306,8 @@ class ESConfig:
         for name in ("robust", "eval_corners"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.rollout_trig not in TRIGS:
+            raise ValueError(f"rollout_trig must be one of {', '.join(map(repr, TRIGS))}, got {self.rollout_trig!r}")
         self.training_envelope()
 
     def training_envelope(self) -> Envelope:
@@ -596,6 +604,7 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
         if (model, cars, stage) not in vecs:
             kwargs = ({**env_kwargs, **scaled(envelope, pool[model], stage)[1].env_kwargs(tyre)} if model >= 0
                       else env_kwargs)
+            kwargs = {**kwargs, "trig": es.rollout_trig}
             vecs[model, cars, stage] = UTurnVectorEnv(cars, **kwargs)
         return vecs[model, cars, stage]
 

@@ -531,6 +531,29 @@ def test_a_fine_tuning_with_hard_cases_trains_on_them_and_resumes_with_its_list(
         assert np.array_equal(state["theta"], whole) and np.array_equal(state["hard"], hard)
 
 
+def test_the_rollout_trig_reaches_the_population_rollouts_only(tmp_path, monkeypatch):
+    import agents.finetune as ft
+
+    tiny = dict(iterations=2, population=4, starts=2, plain_iterations=1, eval_every=2, eval_starts=1, model_pool=2,
+                mine_starts=1, hard_list=2, hard_cases=1, eval_corners=False)
+    seen = []
+    real = ft.population_costs
+
+    def spy(vec, *args, **kwargs):
+        seen.append(vec.integrator.trig)
+        return real(vec, *args, **kwargs)
+
+    monkeypatch.setattr(ft, "population_costs", spy)
+    ft.finetune(4, "fwd", tmp_path / "default", config=ft.ESConfig(**tiny), log=lambda _: None)
+    assert seen and set(seen) == {"libm"}
+    seen.clear()
+    ft.finetune(4, "fwd", tmp_path / "vector", config=ft.ESConfig(**tiny, rollout_trig="vector"), log=lambda _: None)
+    assert seen and set(seen) == {"vector"}
+    assert json.loads((tmp_path / "vector" / "finetune.json").read_text())["rollout_trig"] == "vector"
+    with pytest.raises(ValueError, match="rollout_trig must be one of 'libm', 'vector', got 'fast'"):
+        ft.ESConfig(rollout_trig="fast").check()
+
+
 def test_a_finished_fine_tuning_given_a_larger_budget_goes_on_as_one_run_of_that_budget(tmp_path):
     """``--resume`` with more ES iterations than a finished run had (a budget that is a multiple of eval_every)
     continues it to exactly the weights, hard list and evaluations of one run made with the larger budget."""

@@ -14,7 +14,7 @@ from .backend import MATH
 from .dynamics import ALPHA, BETA, N_STATES, OMEGA, SN, SS, V, trim_state
 from .params import DRIVER_LIMITS, DriverLimits, LayoutLike, Model, TyreLike, Vehicle, make_model
 from .road import U_TURN, Road
-from .simulate import N_SIM, STEER, TORQUE, Integrator
+from .simulate import DEFAULT_TRIG, N_SIM, STEER, TORQUE, Integrator
 
 START_SPEED = 55.0 / 3.6  # [m/s] Table 3
 #: The randomised starts used for robustness work and the leaderboard: uniform +- these around Table 3.
@@ -141,6 +141,8 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``control_period`` [s] (0.05) and ``substeps`` (5 RK4 steps per control period).
     * ``progress_weight`` (1.0, 0 disables shaping), ``reference_speed`` [m/s] (20), ``crash_penalty`` [s] (10).
     * ``render_mode``: None, "rgb_array" or "human"; ``backend``: "auto", "c" (compiled) or "numpy".
+    * ``trig``: how the compiled step computes sin, cos and atan: "libm" (default, the C library) or "vector" (the
+      SIMD routines of :mod:`uturn_env.simd`, within 2 ulp, the batched step about twice as fast; other last bits).
 
     ## Version History
     * v0: initial release.
@@ -167,6 +169,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         crash_penalty: float = 10.0,
         render_mode: str | None = None,
         backend: str = "auto",
+        trig: str = DEFAULT_TRIG,
     ) -> None:
         limits = resolve_limits(limits, max_steer=max_steer, max_steer_rate=max_steer_rate,
                                 max_torque_rate=max_torque_rate, max_torque=max_torque)
@@ -185,7 +188,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"unknown render_mode {render_mode!r}: allowed are None, 'human', 'rgb_array'")
         self.render_mode = render_mode
-        self.integrator = Integrator(self.model, self.road, self.control_period, substeps, backend)
+        self.integrator = Integrator(self.model, self.road, self.control_period, substeps, backend, trig)
 
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         low, high = episode.observation_bounds(self.model, self.road)

@@ -4,8 +4,9 @@ The simulated state ``z`` is the 14 states of MODEL.md followed by the driver st
 the driver commands their rates, held constant over each substep. One RK4 substep is written once, backend-generic,
 on top of :func:`uturn_env.dynamics.derivatives`. Two evaluators share it:
 
-* ``"c"``: CasADi turns the substep into C, which is compiled once per model into a small shared library (cached
-  on disk) and called through ctypes, for single cars and batches alike (OpenMP over the batch);
+* ``"c"``: the substep is written as C over vectors of :data:`uturn_env.simd.LANES` cars (:mod:`uturn_env.simd`),
+  the driver rates and the step outcome as scalar C by CasADi; compiled once per model into a small shared library
+  (cached on disk) and called through ctypes, for single cars and batches alike (OpenMP over the batch);
 * ``"numpy"``: the same Python expressions evaluated on numpy arrays of shape (N,) -- the reference, and the
   fallback where no C compiler is available.
 """
@@ -26,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from . import episode
+from . import episode, simd
 from .backend import NUMPY, CasadiOps
 from .dynamics import N_SIM, N_STATES, OMEGA_F, OMEGA_R, SS, STEER, TORQUE, derivatives, power_limited_torque
 from .files import atomic_path
@@ -79,8 +80,6 @@ static int work_alloc(work_t* wk) {
   casadi_int a = 0, r = 0, i = 0, w = 0, sa, sr, si, sw;
   if (uturn_pre_work(&sa, &sr, &si, &sw)) return 1;
   a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
-  if (uturn_substep_work(&sa, &sr, &si, &sw)) return 1;
-  a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
   if (uturn_post_work(&sa, &sr, &si, &sw)) return 1;
   a = sa > a ? sa : a; r = sr > r ? sr : r; i = si > i ? si : i; w = sw > w ? sw : w;
   wk->arg = (const double**)malloc(sizeof(double*) * (a > 4 ? a : 4));
@@ -92,18 +91,24 @@ static int work_alloc(work_t* wk) {
 
 static void work_free(work_t* wk) { free(wk->arg); free(wk->res); free(wk->iw); free(wk->w); }
 
-/* n_sub RK4 substeps of one car at constant rates */
-static int integrate(work_t* wk, int n_sub, const double* z, const double* rates, double* out) {
-  double buf[2][NZ];
-  const double* src = z;
-  int failed = 0;
-  for (int k = 0; k < n_sub; ++k) {
-    double* dst = (k == n_sub - 1) ? out : buf[k & 1];
-    wk->arg[0] = src; wk->arg[1] = rates; wk->res[0] = dst;
-    failed |= uturn_substep(wk->arg, wk->res, wk->iw, wk->w, 0);
-    src = dst;
+/* n_sub RK4 substeps of m <= LANES cars at constant rates, one car per lane (lanes past m repeat car m - 1):
+   z (m, NZ), rates (m, 2) -> out (m, NZ) */
+static void integrate(int n_sub, long m, const double* z, const double* rates, double* out) {
+  vd a[NZ], b[NZ], r[2];
+  for (int l = 0; l < LANES; ++l) {
+    long c = l < m ? l : m - 1;
+    for (int j = 0; j < NZ; ++j) a[j][l] = z[c * NZ + j];
+    r[0][l] = rates[2 * c]; r[1][l] = rates[2 * c + 1];
   }
-  return failed;
+  const vd* arg[2]; vd* res[1];
+  vd* src = a; vd* dst = b;
+  for (int k = 0; k < n_sub; ++k) {
+    arg[0] = src; arg[1] = r; res[0] = dst;
+    uturn_substep_lanes(arg, res);
+    vd* t = src; src = dst; dst = t;
+  }
+  for (long l = 0; l < m; ++l)
+    for (int j = 0; j < NZ; ++j) out[l * NZ + j] = src[j][l];
 }
 
 static int outcome(work_t* wk, const double* before, const double* after, double* z, double* obs, double* code,
@@ -115,30 +120,33 @@ static int outcome(work_t* wk, const double* before, const double* after, double
 
 /* the integrator alone: z (n, NZ), rates (n, 2) -> out (n, NZ) */
 int uturn_batch(long n, int n_sub, const double* z, const double* rates, double* out) {
-  int failed = 0;
-#pragma omp parallel if (n >= 256) reduction(|:failed)
-  {
-    work_t wk;
-    if (work_alloc(&wk)) { failed = 1; } else {
-#pragma omp for schedule(static)
-      for (long i = 0; i < n; ++i) failed |= integrate(&wk, n_sub, z + i * NZ, rates + 2 * i, out + i * NZ);
-      work_free(&wk);
-    }
-  }
-  return failed;
+#pragma omp parallel for schedule(static) if (n >= 256)
+  for (long i = 0; i < n; i += LANES)
+    integrate(n_sub, n - i < LANES ? n - i : LANES, z + i * NZ, rates + 2 * i, out + i * NZ);
+  return 0;
 }
 
-static int control_one(work_t* wk, int n_sub, const double* zi, const double* ai, double* zo, double* ob,
-                       double* code, double* frac) {
-  double rates[2], next[NZ];
-  int failed = 0, finite = 1;
-  wk->arg[0] = zi; wk->arg[1] = ai; wk->res[0] = rates;
-  failed |= uturn_pre(wk->arg, wk->res, wk->iw, wk->w, 0);
-  failed |= integrate(wk, n_sub, zi, rates, next);
-  for (int k = 0; k < NZ; ++k) finite &= isfinite(next[k]) ? 1 : 0;
-  if (finite) return failed | outcome(wk, zi, next, zo, ob, code, frac);
-  failed |= outcome(wk, zi, zi, zo, ob, code, frac);
-  *code = DIVERGED; *frac = 1.0;
+/* one control step of m <= LANES cars */
+static int control_block(work_t* wk, int n_sub, long m, const double* z, const double* action, double* zo,
+                         double* ob, double* code, double* frac) {
+  double rates[2 * LANES], next[NZ * LANES];
+  int failed = 0;
+  for (long l = 0; l < m; ++l) {
+    wk->arg[0] = z + l * NZ; wk->arg[1] = action + 2 * l; wk->res[0] = rates + 2 * l;
+    failed |= uturn_pre(wk->arg, wk->res, wk->iw, wk->w, 0);
+  }
+  integrate(n_sub, m, z, rates, next);
+  for (long l = 0; l < m; ++l) {
+    const double* zi = z + l * NZ; const double* after = next + l * NZ;
+    int finite = 1;
+    for (int k = 0; k < NZ; ++k) finite &= isfinite(after[k]) ? 1 : 0;
+    if (finite) {
+      failed |= outcome(wk, zi, after, zo + l * NZ, ob + l * NOBS, code + l, frac + l);
+    } else {
+      failed |= outcome(wk, zi, zi, zo + l * NZ, ob + l * NOBS, code + l, frac + l);
+      code[l] = DIVERGED; frac[l] = 1.0;
+    }
+  }
   return failed;
 }
 
@@ -161,8 +169,9 @@ int uturn_control(long n, int n_sub, const double* z, const double* action, doub
   if (n < 256) {  /* small batches (the single env): no thread team */
     work_t wk;
     if (work_alloc(&wk)) return 1;
-    for (long i = 0; i < n; ++i)
-      failed |= control_one(&wk, n_sub, z + i * NZ, action + 2 * i, zout + i * NZ, obs + i * NOBS, code + i, frac + i);
+    for (long i = 0; i < n; i += LANES)
+      failed |= control_block(&wk, n_sub, n - i < LANES ? n - i : LANES, z + i * NZ, action + 2 * i, zout + i * NZ,
+                              obs + i * NOBS, code + i, frac + i);
     work_free(&wk);
     return failed;
   }
@@ -171,9 +180,9 @@ int uturn_control(long n, int n_sub, const double* z, const double* action, doub
     work_t wk;
     if (work_alloc(&wk)) { failed = 1; } else {
 #pragma omp for schedule(static)
-      for (long i = 0; i < n; ++i)
-        failed |= control_one(&wk, n_sub, z + i * NZ, action + 2 * i, zout + i * NZ, obs + i * NOBS, code + i,
-                              frac + i);
+      for (long i = 0; i < n; i += LANES)
+        failed |= control_block(&wk, n_sub, n - i < LANES ? n - i : LANES, z + i * NZ, action + 2 * i,
+                                zout + i * NZ, obs + i * NOBS, code + i, frac + i);
       work_free(&wk);
     }
   }
@@ -183,7 +192,7 @@ int uturn_control(long n, int n_sub, const double* z, const double* action, doub
 
 _LOCK = threading.Lock()
 _LIBS: dict[str, Any] = {}
-_SOURCE_VERSION = "8"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
+_SOURCE_VERSION = "9"  # bump when the equations or the wrapper change, so cached libraries are rebuilt
 
 
 def cache_dir() -> Path:
@@ -191,10 +200,51 @@ def cache_dir() -> Path:
     return Path(os.environ.get("UTURN_ENV_CACHE", Path.home() / ".cache" / "uturn_env"))
 
 
-def _model_key(model: Model, road: Road, dt: float, h: float) -> str:
-    text = repr((_SOURCE_VERSION, model, road, dt, h, os.environ.get("UTURN_ENV_CFLAGS", "-O2")))
+#: How the compiled RK4 substep computes sin, cos and atan (:data:`uturn_env.simd.TRIGS`): "libm", the C library's
+#: (the bits every shipped driver and result was made with), or "vector", the routines of :mod:`uturn_env.simd`
+#: (within 2 ulp of the correctly rounded values; the batched step about twice as fast, results/bench_env.txt).
+DEFAULT_TRIG = "libm"
+
+
+def check_trig(trig: str) -> str:
+    if trig not in simd.TRIGS:
+        raise ValueError(f"unknown trig {trig!r}: allowed are {', '.join(map(repr, simd.TRIGS))}")
+    return trig
+
+
+def compile_flags() -> list[str]:
+    """The C compiler's flags: $UTURN_ENV_CFLAGS (default -O2), no fused multiply-adds, and AVX2 where this CPU has
+    it (4 doubles per instruction; without it the same code runs on SSE2 at about a third of the speed). The
+    results do not depend on the instruction set: the code is plain IEEE arithmetic, never contracted. With GCC,
+    no second scheduling pass (measured: the substep compiles in half the time and runs ~15 % faster without it;
+    scheduling never changes a result)."""
+    flags = [*os.environ.get("UTURN_ENV_CFLAGS", "-O2").split(), "-ffp-contract=off"]
+    if "clang" not in Path(_compiler()).name:
+        flags.append("-fno-schedule-insns2")
+    if _cpu_has_avx2():
+        flags.append("-mavx2")
+    return flags
+
+
+def _compiler() -> str:
+    compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+    if compiler is None:
+        raise RuntimeError("no C compiler found (set CC)")
+    return compiler
+
+
+def _cpu_has_avx2() -> bool:
+    try:
+        with open("/proc/cpuinfo") as info:
+            return any(line.startswith("flags") and " avx2" in line for line in info)
+    except OSError:  # not Linux: the portable build
+        return False
+
+
+def _model_key(model: Model, road: Road, dt: float, h: float, trig: str) -> str:
+    text = repr((_SOURCE_VERSION, model, road, dt, h, compile_flags(), trig))
     # the dynamics source is part of the key, so an edited equation never meets a stale library
-    for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py", "episode.py"):
+    for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py", "episode.py", "simd.py"):
         text += (Path(__file__).parent / module).read_text()
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -217,27 +267,16 @@ def _symbolic_functions(model: Model, road: Road, dt: float, h: float) -> list[A
     return [pre, sub, post]
 
 
-def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
-    import casadi as ca
-
-    key = _model_key(model, road, dt, h)
-    target = cache_dir() / f"uturn_{key}.so"
-    if target.exists():
-        return target
-    compiler = os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
-    if compiler is None:
-        raise RuntimeError("no C compiler found (set CC)")
+def build_library(source: str, target: Path, flags: list[str] | None = None) -> Path:
+    """Compiles C ``source`` into the shared library ``target`` (written atomically), with :func:`compile_flags`
+    unless ``flags`` are given, and OpenMP where the compiler has it."""
+    compiler = _compiler()
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp, atomic_path(target) as lib:  # never half-written
-        gen = ca.CodeGenerator("uturn_model.c", {"with_header": False, "casadi_int": "long long int"})
-        for fun in _symbolic_functions(model, road, dt, h):
-            gen.add(fun)
-        gen.generate(tmp + os.sep)
-        source = Path(tmp) / "uturn_model.c"
-        wrapper = _WRAPPER % {"nz": N_SIM, "nobs": N_OBS, "diverged": episode.DIVERGED}
-        source.write_text(source.read_text() + wrapper)
-        flags = os.environ.get("UTURN_ENV_CFLAGS", "-O2").split()
-        cmd = [compiler, *flags, "-fPIC", "-shared", "-fopenmp", "-o", str(lib), str(source), "-lm"]
+        path = Path(tmp) / "source.c"
+        path.write_text(source)
+        cmd = [compiler, *(compile_flags() if flags is None else flags), "-fPIC", "-shared", "-fopenmp", "-o",
+               str(lib), str(path), "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:  # retry without OpenMP (e.g. clang without libomp)
             cmd.remove("-fopenmp")
@@ -247,11 +286,59 @@ def _compile(model: Model, road: Road, dt: float, h: float) -> Path:
     return target
 
 
-def _load_library(model: Model, road: Road, dt: float, h: float) -> Any:
+_SCALAR_LANES = r"""
+/* trig "libm": the substep one lane at a time through CasADi's scalar code (the C library's sin, cos and atan) */
+static void uturn_substep_lanes(const vd** arg, vd** res) {
+  double z[%(nz)d], rates[2], out[%(nz)d], w[%(sz_w)d];
+  long long iw[%(sz_iw)d];
+  const double* a[%(sz_arg)d]; double* r[%(sz_res)d];
+  for (int l = 0; l < LANES; ++l) {
+    for (int j = 0; j < %(nz)d; ++j) z[j] = arg[0][j][l];
+    rates[0] = arg[1][0][l]; rates[1] = arg[1][1][l];
+    a[0] = z; a[1] = rates; r[0] = out;
+    uturn_substep(a, r, iw, w, 0);
+    for (int j = 0; j < %(nz)d; ++j) res[0][j][l] = out[j];
+  }
+}
+"""
+
+
+def model_source(model: Model, road: Road, dt: float, h: float, trig: str = DEFAULT_TRIG) -> str:
+    """The C source of a model's library: CasADi's scalar code of the driver rates and the step outcome; the RK4
+    substep over vectors of :data:`uturn_env.simd.LANES` cars (trig "vector": :mod:`uturn_env.simd`'s code; trig
+    "libm": CasADi's scalar code, lane by lane, which compiles in half the time of the vector walker's libm form
+    and runs faster); and the batch loops (``_WRAPPER``)."""
+    import casadi as ca
+
+    pre, sub, post = _symbolic_functions(model, road, dt, h)
+    scalar_funs = (pre, post) if check_trig(trig) == "vector" else (pre, sub, post)
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator("uturn_model.c", {"with_header": False, "casadi_int": "long long int"})
+        for fun in scalar_funs:  # scalar C, one car per call
+            gen.add(fun)
+        gen.generate(tmp + os.sep)
+        scalar = (Path(tmp) / "uturn_model.c").read_text()
+    if trig == "vector":
+        lanes = simd.prelude() + simd.function_source(sub, "uturn_substep_lanes", trig)
+    else:
+        lanes = simd.prelude() + _SCALAR_LANES % {"nz": N_SIM, "sz_w": max(sub.sz_w(), 1),
+                                                   "sz_iw": max(sub.sz_iw(), 1), "sz_arg": max(sub.sz_arg(), 2),
+                                                   "sz_res": max(sub.sz_res(), 1)}
+    return scalar + lanes + _WRAPPER % {"nz": N_SIM, "nobs": N_OBS, "diverged": episode.DIVERGED}
+
+
+def _compile(model: Model, road: Road, dt: float, h: float, trig: str) -> Path:
+    target = cache_dir() / f"uturn_{_model_key(model, road, dt, h, trig)}.so"
+    if not target.exists():
+        build_library(model_source(model, road, dt, h, trig), target)
+    return target
+
+
+def _load_library(model: Model, road: Road, dt: float, h: float, trig: str) -> Any:
     with _LOCK:
-        key = _model_key(model, road, dt, h)
+        key = _model_key(model, road, dt, h, trig)
         if key not in _LIBS:
-            lib = ctypes.CDLL(str(_compile(model, road, dt, h)))
+            lib = ctypes.CDLL(str(_compile(model, road, dt, h, trig)))
             ptr = ctypes.c_void_p
             lib.uturn_batch.restype = lib.uturn_control.restype = lib.uturn_observe.restype = ctypes.c_int
             lib.uturn_observe.argtypes = [ctypes.c_long, ptr, ptr, ptr, ptr, ptr]
@@ -268,7 +355,9 @@ class Integrator:
     the actions, integration, power cap, observation, termination code, finish fraction), in one compiled call.
     """
 
-    def __init__(self, model: Model, road: Road, dt: float, substeps: int, backend: str = "auto") -> None:
+    def __init__(self, model: Model, road: Road, dt: float, substeps: int, backend: str = "auto",
+                 trig: str = DEFAULT_TRIG) -> None:
+        self.trig = check_trig(trig)
         if backend not in ("auto", "c", "numpy"):
             raise ValueError(f"unknown backend {backend!r}: allowed are 'auto', 'c', 'numpy'")
         if not (isinstance(substeps, int) and substeps >= 1):
@@ -285,7 +374,7 @@ class Integrator:
         """The compiled library of this model (built or found in the disk cache); None with a warning when it
         cannot be had and ``required`` is false."""
         try:
-            return _load_library(self.model, self.road, self.dt, self.h)
+            return _load_library(self.model, self.road, self.dt, self.h, self.trig)
         except Exception as err:  # noqa: BLE001 - any build problem falls back to numpy unless C is required
             if required:
                 raise RuntimeError(f"the C backend is unavailable: {err}") from err
