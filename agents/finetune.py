@@ -326,7 +326,8 @@ def training_models(envelope: Envelope, count: int, seed: int) -> list[Perturbat
 #: the option existed. A resumed run or a settings record without such a field means this value, not today's default.
 LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "edge_margin": 0.0, "edge_weight": 10.0,
                                  "hard_cases": 0, "hard_list": 16, "mine_starts": 2,
-                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 0.5, "decay_confirm_cases": 0}
+                                 "decay_iterations": 0, "lr_final": 1.0, "sigma_final": 0.5, "decay_confirm_cases": 0,
+                                 "rollout_trig": "libm"}
 # (without a decay, lr_final and sigma_final change nothing: any value reproduces such a run; today's defaults)
 
 #: Defaults changed since runs began to save their settings: option -> its earlier default(s). A shipped driver

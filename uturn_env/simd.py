@@ -10,10 +10,12 @@ IEEE arithmetic (no library calls).
 Bits: every arithmetic instruction is the IEEE operation CasADi's scalar code does (+, -, *, /, sqrt are correctly
 rounded, comparisons and selections exact), and the code is compiled with ``-ffp-contract=off`` (no fused
 multiply-adds), so the result of an instruction does not depend on the lane, the instruction set the compiler picks
-(SSE2 or AVX2) or the machine. Only sin, cos and atan differ from the C library's, by at most about an ulp: they are
-Taylor polynomials after an exact-enough range reduction, with coefficients computed below from their closed forms
-(the tests hold them to 2 ulp of the correctly rounded values on wide ranges). ``trig="libm"`` writes the library
-calls instead, one lane at a time: the same bits as CasADi's scalar code, which the tests use to check the walker.
+(SSE2 or AVX2) or the machine. Only sin, cos and atan differ from the C library's, by at most 2 ulp of the correctly
+rounded values (tested against mpmath on wide ranges): Taylor polynomials (coefficients computed below from their
+closed forms, evaluated by Estrin's scheme) after a Cody-Waite range reduction (constants computed below from pi).
+``trig="libm"`` writes the library calls instead, one lane at a time: the same bits as CasADi's scalar code, which
+the tests use to check the walker (the env's "libm" library uses CasADi's scalar code itself, which compiles
+faster).
 """
 
 from __future__ import annotations
