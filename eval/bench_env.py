@@ -1,18 +1,21 @@
 """Speed benchmark of the simulator, measured side by side in one run.
 
-    python -m eval.bench_env [--steps 20000]
+    python -m eval.bench_env [--steps 20000] > results/bench_env.txt     # absolute speeds (an idle machine)
+    python -m eval.bench_env --trig > results/bench_trig.txt            # libm against vector, side by side
 
-Prints microseconds per ``step`` of ``gym.make("UTurn-v0")`` and of Gymnasium's ``Pendulum-v1`` (the reference:
-target ratio <= 1), agent-steps/s of the batched env at N = 1, 64, 1024, 4096 (target >= 250k at 4096), and the
-two ways the compiled step can compute sin, cos and atan (``trig``: "libm", the C library's, the default, and
-"vector", the routines of :mod:`uturn_env.simd`) side by side, alternating: CPU time of the batched env and of the
-ES stage's population rollouts (48 candidates x 6 starts of the shipped gravel-AWD driver, as one iteration of
+The first prints microseconds per ``step`` of ``gym.make("UTurn-v0")`` and of Gymnasium's ``Pendulum-v1`` (the
+reference: target ratio <= 1) and agent-steps/s of the batched env at N = 1, 64, 1024, 4096 (target >= 250k at
+4096); the second (``--trig``: ratios, which hold on a loaded machine too) the two ways the compiled step can
+compute sin, cos and atan (``trig``: "libm", the C library's, the default, and "vector", the routines of
+:mod:`uturn_env.simd`) side by side, alternating, one thread: CPU time of the batched env and of the ES stage's
+population rollouts (48 candidates x 6 starts of the shipped gravel-AWD driver, as one iteration of
 ``agents.finetune`` drives them).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from typing import Any
@@ -122,8 +125,16 @@ def trig_side_by_side(repeats: int) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=20000, help="steps per single-env timing")
+    parser.add_argument("--trig", action="store_true", help="only the libm / vector comparison")
     parser.add_argument("--repeats", type=int, default=6, help="alternating repeats of the trig comparison")
     args = parser.parse_args()
+    print(f"1-minute load average of the machine at the start: {os.getloadavg()[0]:.2f}")
+    if args.trig:
+        os.environ["OMP_NUM_THREADS"] = "1"  # before the first model library (and its OpenMP runtime) loads
+        for line in trig_side_by_side(args.repeats):
+            print(line)
+        print(f"1-minute load average at the end: {os.getloadavg()[0]:.2f}")
+        return
     uturn = time_single("UTurn-v0", args.steps)
     pendulum = time_single("Pendulum-v1", args.steps)
     print(f"single env step, gym.make wrappers included (best of 3 x {args.steps} steps):")
@@ -134,8 +145,7 @@ def main() -> None:
     for n in (1, 64, 1024, 4096):
         print(f"  N = {n:5d}  {time_batched(n):12,.0f} agent-steps/s")
     print("target: >= 250,000 agent-steps/s at N = 4096")
-    for line in trig_side_by_side(args.repeats):
-        print(line)
+    print(f"1-minute load average at the end: {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

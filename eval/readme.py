@@ -84,13 +84,18 @@ def _paragraph(path: Path, heading: str) -> str:
 BLOCKS: dict[str, Callable[[Path], str]] = {name: _block(name) for name in SOURCES}
 
 
-def _bench_env(results: Path = RESULTS) -> str:
-    """The env benchmark (``python -m eval.bench_env``), its plain-text report as it is."""
-    path = results / "bench_env.txt"
-    return f"```\n{path.read_text().strip()}\n```" if path.exists() else _missing(path)
+def _text_report(name: str) -> Callable[[Path], str]:
+    """A benchmark's plain-text report (results/<name>.txt) as it is."""
+
+    def block(results: Path = RESULTS) -> str:
+        path = results / f"{name}.txt"
+        return f"```\n{path.read_text().strip()}\n```" if path.exists() else _missing(path)
+
+    return block
 
 
-BLOCKS["bench_env"] = _bench_env
+BLOCKS["bench_env"] = _text_report("bench_env")  # python -m eval.bench_env
+BLOCKS["bench_trig"] = _text_report("bench_trig")  # python -m eval.bench_env --trig
 
 
 def _mesh(results: Path = RESULTS) -> str:

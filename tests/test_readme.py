@@ -27,7 +27,8 @@ def test_a_changed_results_file_makes_its_block_stale(tmp_path):
 
 
 @pytest.mark.parametrize("block, file, text", [("mesh", "table4.md", "Result: "),
-                                               ("bench_env", "bench_env.txt", "UTurn-v0 ")])
+                                               ("bench_env", "bench_env.txt", "UTurn-v0 "),
+                                               ("bench_trig", "bench_trig.txt", "ES population")])
 def test_a_block_of_text_follows_its_file(tmp_path, block, file, text):
     """The blocks that are not a table (the mesh-convergence sentences of results/table4.md, the env benchmark's
     report) are the files' text, not typed into the README."""

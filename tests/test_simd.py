@@ -19,7 +19,7 @@ void apply(long n, const double* x, double* y) {  /* x (n, NIN), y (n, NOUT), n 
     vd a[NIN], o[NOUT];
     for (int l = 0; l < LANES; ++l) for (int j = 0; j < NIN; ++j) a[j][l] = x[(i + l) * NIN + j];
     const vd* arg[1] = {a}; vd* res[1] = {o};
-    f_lanes(arg, res);
+    f_lanes(arg, res, LANES);
     for (int l = 0; l < LANES; ++l) for (int j = 0; j < NOUT; ++j) y[(i + l) * NOUT + j] = o[j][l];
   }
 }

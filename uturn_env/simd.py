@@ -229,7 +229,8 @@ def _sincos_pairs(fun: Any, ops: list[str]) -> dict[int, int]:
 
 
 def function_source(fun: Any, name: str, trig: str = "vector") -> str:
-    """C source of ``void name(const vd** arg, vd** res)``: ``fun`` evaluated on LANES cars at once.
+    """C source of ``void name(const vd** arg, vd** res, int lanes_used)``: ``fun`` evaluated on LANES cars at
+    once (all of them, whatever ``lanes_used``: the argument is there for a scalar stand-in with the same call).
 
     ``arg[i][j]`` holds nonzero j of input i for every lane, ``res[i][j]`` the same for the outputs. ``fun`` must
     be an SX function built from the operations this module knows (an unknown one raises, naming it).
@@ -243,7 +244,9 @@ def function_source(fun: Any, name: str, trig: str = "vector") -> str:
     names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_")}
     ops = [names[fun.instruction_id(k)] for k in range(fun.n_instructions())]
     partner = _sincos_pairs(fun, ops) if trig == "vector" else {}
-    lines = [f"static void {name}(const vd** arg, vd** res) {{", f"  vd w[{max(fun.sz_w(), 1)}];"]
+    lines = [f"static void {name}(const vd** arg, vd** res, int lanes_used) {{",
+             "  (void)lanes_used;  /* every lane is computed: one vector instruction does them all */",
+             f"  vd w[{max(fun.sz_w(), 1)}];"]
     for k, op in enumerate(ops):
         args, outs = fun.instruction_input(k), fun.instruction_output(k)
         if op == "OP_INPUT":

@@ -104,7 +104,7 @@ static void integrate(int n_sub, long m, const double* z, const double* rates, d
   vd* src = a; vd* dst = b;
   for (int k = 0; k < n_sub; ++k) {
     arg[0] = src; arg[1] = r; res[0] = dst;
-    uturn_substep_lanes(arg, res);
+    uturn_substep_lanes(arg, res, (int)m);
     vd* t = src; src = dst; dst = t;
   }
   for (long l = 0; l < m; ++l)
@@ -287,12 +287,13 @@ def build_library(source: str, target: Path, flags: list[str] | None = None) -> 
 
 
 _SCALAR_LANES = r"""
-/* trig "libm": the substep one lane at a time through CasADi's scalar code (the C library's sin, cos and atan) */
-static void uturn_substep_lanes(const vd** arg, vd** res) {
+/* trig "libm": the substep one lane at a time through CasADi's scalar code (the C library's sin, cos and atan),
+   the first m lanes only (the others are padding) */
+static void uturn_substep_lanes(const vd** arg, vd** res, int m) {
   double z[%(nz)d], rates[2], out[%(nz)d], w[%(sz_w)d];
   long long iw[%(sz_iw)d];
   const double* a[%(sz_arg)d]; double* r[%(sz_res)d];
-  for (int l = 0; l < LANES; ++l) {
+  for (int l = 0; l < m; ++l) {
     for (int j = 0; j < %(nz)d; ++j) z[j] = arg[0][j][l];
     rates[0] = arg[1][0][l]; rates[1] = arg[1][1][l];
     a[0] = z; a[1] = rates; r[0] = out;
