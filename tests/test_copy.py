@@ -17,14 +17,14 @@ def random_actions(seed, n, shape=(2,)):
 
 
 @pytest.mark.parametrize("how", sorted(COPIERS))
-@pytest.mark.parametrize("backend", ["c", "numpy"])
-def test_single_env_copy_continues_identically(how, backend):
-    env = UTurnEnv(4, "awd", backend=backend)
+@pytest.mark.parametrize("backend, trig", [("c", "libm"), ("c", "vector"), ("numpy", "libm")])
+def test_single_env_copy_continues_identically(how, backend, trig):
+    env = UTurnEnv(4, "awd", backend=backend, trig=trig)
     env.reset(seed=3, options=RANDOM_START)
     for a in random_actions(0, 5):
         env.step(a)
     twin = COPIERS[how](env)
-    assert twin.integrator.backend == backend
+    assert twin.integrator.backend == backend and twin.integrator.trig == trig
     assert twin.time == env.time and np.array_equal(twin.sim_state, env.sim_state)
     for a in random_actions(1, 20):
         mine, theirs = env.step(a), twin.step(a)

@@ -354,6 +354,8 @@ class Integrator:
 
     :meth:`step` integrates at given rates; :meth:`control` is a whole control step of the env (driver rates from
     the actions, integration, power cap, observation, termination code, finish fraction), in one compiled call.
+    ``trig`` (:data:`DEFAULT_TRIG`) picks the compiled substep's sin, cos and atan; the numpy backend always uses
+    numpy's.
     """
 
     def __init__(self, model: Model, road: Road, dt: float, substeps: int, backend: str = "auto",
