@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -67,7 +68,9 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     cell_rows = [r for r in seed_rows
                  if (int(r["tyre"]), str(r["layout"])) == (tyre, layout) and r.get("es_iterations") == budget]
     spread = sorted(float(r["gap_pct"]) for r in cell_rows if r.get("finished"))
-    same_command = [float(r["gap_pct"]) for r in cell_rows if r.get("command") == run.get("command")]
+    # the seed table's run of the same command: its gap, None where it did not finish (DNF)
+    same_command = [float(r["gap_pct"]) if r.get("finished") and math.isfinite(float(r["gap_pct"])) else None
+                    for r in cell_rows if r.get("command") == run.get("command")]
     gap = nominal_gap(run)
     same = weights_digest(run_driver) == weights_digest(shipped)
     if same:
@@ -84,6 +87,7 @@ def compare(run_driver: Path, shipped: Path, seed_rows: Sequence[dict[str, Any]]
     return {"tyre": tyre, "layout": layout, "verdict": verdict, "same_weights": same, "gap_pct": gap,
             "shipped_gap_pct": nominal_gap(ship), "spread": [spread[0], spread[-1]] if spread else None,
             "spread_runs": len(spread), "seed_run_gap_pct": same_command[0] if same_command else None,
+            "seed_run_recorded": bool(same_command),
             "es_iterations": budget, "shipped_es_iterations": es_budget(ship),
             "command": run.get("command"), "shipped_command": ship.get("command"),
             "cpu_seconds": run.get("cpu_seconds"), "shipped_cpu_seconds": ship.get("cpu_seconds"),
@@ -116,7 +120,7 @@ def report(c: dict[str, Any]) -> str:
     if c["spread"] is not None:
         lines.append(f"  seed spread of the cell at {c['es_iterations']} ES iterations: {_pct(c['spread'][0])} .. "
                      f"{_pct(c['spread'][1])} ({c['spread_runs']} runs of the seed table)")
-    if c.get("seed_run_gap_pct") is not None:
+    if c.get("seed_run_recorded", c.get("seed_run_gap_pct") is not None):
         lines.append(f"  the seed table's run of the same command: gap {_pct(c['seed_run_gap_pct'])} "
                      f"({'the same' if c['seed_run_gap_pct'] == c['gap_pct'] else 'another'})")
     if not c["shipped_packages_recorded"]:
@@ -150,8 +154,8 @@ def write_tables(result: dict[str, Any], out: Path) -> None:
              "shipped) | weights | gap run [%] | gap shipped [%] | seed-table run [%] | seed spread [%] | verdict |",
              "|---|---|---|---|---:|---|---|---:|---:|---:|---|---|"]
     for r in rows:
-        seed_run = r.get("seed_run_gap_pct")  # rows written before it was recorded have none
-        seed_run_text = "-" if seed_run is None else _number(seed_run)
+        seed_run = r.get("seed_run_gap_pct")  # None: no such row (or a row written before it was recorded), or DNF
+        seed_run_text = _number(seed_run) if r.get("seed_run_recorded", seed_run is not None) else "-"
         spread = "-" if r["spread"] is None else f"{_number(r['spread'][0])} .. {_number(r['spread'][1])}"
         minutes = " / ".join("-" if v is None else f"{v / 60:.1f}"
                              for v in (r["cpu_seconds"], r["shipped_cpu_seconds"]))

@@ -109,8 +109,16 @@ def test_a_run_of_a_seed_table_command_is_set_against_that_row(run, tmp_path):
     (row,) = json.loads((out / "reproduction.json").read_text())
     assert row["seed_run_gap_pct"] == 4.0  # the seed-2 row, not the seed-0 or seed-1 one
     assert "| +4.00 |" in (out / "reproduction.md").read_text()
-    rows[2]["es_iterations"] = 2500  # the same command at another ES budget is another run
+    rows[2].update(gap_pct=float("nan"), finished=False)  # that run did not finish: DNF, not "+nan"
     seeds.write_text(json.dumps(rows))
     reproduce.main([str(run), "--seeds", str(seeds), "--out", str(out)])
     (row,) = json.loads((out / "reproduction.json").read_text())
-    assert row["seed_run_gap_pct"] is None
+    assert row["seed_run_gap_pct"] is None and row["seed_run_recorded"]
+    table = (out / "reproduction.md").read_text()
+    assert "nan" not in table.lower() and "| DNF |" in table
+    assert "the seed table's run of the same command: gap DNF" in reproduce.report(row)
+    rows[2].update(gap_pct=4.0, finished=True, es_iterations=2500)  # the same command at another ES budget: another
+    seeds.write_text(json.dumps(rows))
+    reproduce.main([str(run), "--seeds", str(seeds), "--out", str(out)])
+    (row,) = json.loads((out / "reproduction.json").read_text())
+    assert row["seed_run_gap_pct"] is None and not row["seed_run_recorded"]
