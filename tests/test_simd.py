@@ -154,11 +154,12 @@ def test_a_car_gives_the_same_bits_in_any_lane_and_batch(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64") or not simulate._cpu_has_avx2(),
                     reason="needs an x86-64 CPU with AVX2 and FMA")
-def test_the_bits_do_not_depend_on_the_instruction_set(tmp_path, monkeypatch):
+@pytest.mark.parametrize("trig", simd.TRIGS)
+def test_the_bits_do_not_depend_on_the_instruction_set(tmp_path, monkeypatch, trig):
     """The model library built for SSE2, for AVX2 and for AVX2 with FMA (which the flags forbid to contract)."""
     monkeypatch.setenv("UTURN_ENV_CACHE", str(tmp_path))
     integ = UTurnEnv(1, "awd").integrator
-    source = simulate.model_source(integ.model, integ.road, integ.dt, integ.h, "vector")
+    source = simulate.model_source(integ.model, integ.road, integ.dt, integ.h, trig)
     portable = [f for f in simulate.compile_flags() if f != "-mavx2"]
     results = []
     env = UTurnEnv(1, "awd")
