@@ -14,6 +14,7 @@ on top of :func:`uturn_env.dynamics.derivatives`. Two evaluators share it:
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -233,6 +234,7 @@ def _compiler() -> str:
     return compiler
 
 
+@functools.cache
 def _cpu_has_avx2() -> bool:
     try:
         with open("/proc/cpuinfo") as info:
@@ -241,11 +243,18 @@ def _cpu_has_avx2() -> bool:
         return False
 
 
-def _model_key(model: Model, road: Road, dt: float, h: float, trig: str) -> str:
-    text = repr((_SOURCE_VERSION, model, road, dt, h, compile_flags(), trig))
-    # the dynamics source is part of the key, so an edited equation never meets a stale library
+@functools.cache
+def _source_digest() -> str:
+    """sha256 of the modules the compiled code is generated from, as this process loaded them (read once)."""
+    text = ""
     for module in ("dynamics.py", "tyre.py", "simulate.py", "backend.py", "road.py", "episode.py", "simd.py"):
         text += (Path(__file__).parent / module).read_text()
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _model_key(model: Model, road: Road, dt: float, h: float, trig: str) -> str:
+    # the dynamics source is part of the key, so an edited equation never meets a stale library
+    text = repr((_SOURCE_VERSION, model, road, dt, h, compile_flags(), trig, _source_digest()))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
