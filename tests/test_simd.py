@@ -185,3 +185,31 @@ def test_unknown_operation_and_math_are_named():
         simd.function_source(ca.Function("f", [x], [x]), "f_lanes", "fast")
     with pytest.raises(ValueError, match="unknown trig 'approximate': allowed are 'libm', 'vector'"):
         UTurnEnv(1, "awd", trig="approximate")
+
+
+def test_an_edited_equation_gets_its_own_library(tmp_path):
+    """The generating sources are part of the library's cache key: a copy of the package with one edited line in
+    dynamics.py (a comment) keys every model differently."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import uturn_env
+
+    copy = tmp_path / "uturn_env"
+    shutil.copytree(Path(uturn_env.__file__).parent, copy, ignore=shutil.ignore_patterns("data", "__pycache__"))
+    shutil.copytree(Path(uturn_env.__file__).parent / "data", copy / "data")
+    code = ("from uturn_env import UTurnEnv, simulate; i = UTurnEnv(1, 'awd', backend='numpy').integrator; "
+            "print(simulate._model_key(i.model, i.road, i.dt, i.h, 'libm'))")
+
+    def key(root: Path) -> str:
+        out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    before = key(tmp_path)
+    assert before == key(tmp_path)  # the same sources, the same key
+    with open(copy / "dynamics.py", "a") as f:
+        f.write("# an edit\n")
+    assert key(tmp_path) != before
