@@ -233,8 +233,8 @@ class ESConfig:
     robustness set and the envelope draw that the 4000-iteration drivers finished, 100 confirmation cases or
     not). ``rollout_trig`` is how the population rollouts' env computes sin, cos and atan (``trig`` of
     :class:`uturn_env.UTurnEnv`): "libm" (the default; the bits of the shipped drivers) or "vector" (the SIMD
-    routines, within 2 ulp; the rollouts about a third cheaper, results/bench_env.txt). The evaluations that keep an
-    actor always run in the default env."""
+    routines, within 2 ulp; cheaper rollouts, measured side by side in results/bench_trig.txt). The evaluations
+    that keep an actor always run in the default env."""
 
     iterations: int = 4000
     population: int = 48

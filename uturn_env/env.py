@@ -142,7 +142,7 @@ class UTurnEnv(gym.Env[np.ndarray, np.ndarray]):
     * ``progress_weight`` (1.0, 0 disables shaping), ``reference_speed`` [m/s] (20), ``crash_penalty`` [s] (10).
     * ``render_mode``: None, "rgb_array" or "human"; ``backend``: "auto", "c" (compiled) or "numpy".
     * ``trig``: how the compiled step computes sin, cos and atan: "libm" (default, the C library) or "vector" (the
-      SIMD routines of :mod:`uturn_env.simd`, within 2 ulp, the batched step about twice as fast; other last bits).
+      SIMD routines of :mod:`uturn_env.simd`, within 2 ulp, faster: results/bench_trig.txt; other last bits).
 
     ## Version History
     * v0: initial release.

@@ -203,7 +203,7 @@ def cache_dir() -> Path:
 
 #: How the compiled RK4 substep computes sin, cos and atan (:data:`uturn_env.simd.TRIGS`): "libm", the C library's
 #: (the bits every shipped driver and result was made with), or "vector", the routines of :mod:`uturn_env.simd`
-#: (within 2 ulp of the correctly rounded values; the batched step about twice as fast, results/bench_env.txt).
+#: (within 2 ulp of the correctly rounded values; faster: the side-by-side CPU times are in results/bench_trig.txt).
 DEFAULT_TRIG = "libm"
 
 
