@@ -47,6 +47,7 @@ from .finetune import ActorVector, Adam
 
 EDGE_OBS = (12, 13)  # rear and front axle offset / half-width (UTurnEnv observation table)
 CHECKPOINT = "grad_state.npz"
+SNAPSHOTS = "snapshots"
 
 
 @dataclass
@@ -222,9 +223,11 @@ class GradConfig:
 
 
 def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | None = None, *,
-                      resume: bool = False, log: Any = print) -> dict[str, Any]:
+                      resume: bool = False, log: Any = print, snapshot_every: int = 0) -> dict[str, Any]:
     """Gradient fine-tuning of the driver in ``source`` into ``out`` (kept driver in ``out/best``, history in
-    ``grad.csv``, checkpoint every evaluation; ``resume`` continues it exactly)."""
+    ``grad.csv``, checkpoint every evaluation; ``resume`` continues it exactly). With ``snapshot_every`` (a multiple
+    of ``eval_every``) the weights at iteration 0 and every ``snapshot_every`` iterations are also kept, as
+    ``out/snapshots/<iteration>.npy`` (:func:`load_snapshot`)."""
     import torch
 
     from . import SACDriver
@@ -233,6 +236,9 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
     torch.set_num_threads(1)
     cfg = config or GradConfig()
     cfg.check()
+    if snapshot_every and (isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int)
+                           or snapshot_every < 0 or snapshot_every % cfg.eval_every):
+        raise ValueError(f"snapshot_every must be a multiple of eval_every={cfg.eval_every}, got {snapshot_every!r}")
     out = Path(out)
     state_file = out / CHECKPOINT
     if resume and not state_file.exists():
@@ -257,6 +263,12 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
     dt, length = nominal.control_period, nominal.road.length
     c0 = cpu_time()
 
+    def snapshot(iteration: int, weights: np.ndarray) -> None:
+        if snapshot_every and iteration % snapshot_every == 0:
+            buffer = io.BytesIO()
+            np.save(buffer, weights)
+            write_atomic(out / SNAPSHOTS / f"{iteration}.npy", buffer.getvalue())
+
     def evaluate_theta(weights: np.ndarray) -> dict[str, Any]:
         driver.policy.actor.load_state_dict(vector.state_dict(weights))
         return evaluate(PolicyDriver(driver.policy), driver.config, cfg.eval_starts)
@@ -266,6 +278,7 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
         best_score = score(result)
         write_driver(out / "best", vector.state_dict(theta), driver.config, {**result, "iteration": 0})
         append_history(out / "grad.csv", _row(0, result, math.nan, cpu_before + cpu_time() - c0))
+        snapshot(0, theta)
         log(f"start: {result['time']:.3f} s ({result['gap_percent']:+.2f} %)")
     for iteration in range(start, cfg.iterations):
         layers = vector.split(theta)
@@ -295,6 +308,7 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
             append_history(out / "grad.csv", _row(iteration + 1, result, mean_cost, cpu_before + cpu_time() - c0))
             log(f"iteration {iteration + 1}: {result['time']:.3f} s ({result['gap_percent']:+.2f} %), finish "
                 f"{result['finish_rate']:.2f}{tag}")
+            snapshot(iteration + 1, theta)
             buffer = io.BytesIO()
             np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration + 1,
                      best_score=best_score, cpu=cpu_before + cpu_time() - c0)
@@ -302,6 +316,19 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
     if start >= cfg.iterations:
         log(f"{out}: the budget of {cfg.iterations} iterations is already reached")
     return json.loads((out / "best" / "result.json").read_text())
+
+
+def load_snapshot(source: str | Path, weights: str | Path) -> Any:
+    """The driver of ``source`` (an :class:`agents.SACDriver` folder) with the actor weights of a snapshot file."""
+    from . import SACDriver
+
+    driver = SACDriver(source)
+    vector = ActorVector(driver.policy.actor.state_dict())
+    theta = np.load(weights)
+    if theta.shape != (vector.size,):
+        raise ValueError(f"{weights} holds {theta.shape} weights, the actor of {source} has {vector.size}")
+    driver.policy.actor.load_state_dict(vector.state_dict(theta))
+    return driver
 
 
 def _row(iteration: int, result: dict[str, Any], cost: float, cpu: float) -> dict[str, Any]:
