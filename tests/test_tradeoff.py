@@ -1,0 +1,29 @@
+"""eval.tradeoff: the measured path from a shipped driver towards a faster one."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from eval.tradeoff import cell_rows, to_markdown
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_path_starts_at_the_shipped_driver_and_is_not_redone(tmp_path):
+    """Iteration 0 is the shipped default driver: its nominal time and robustness-set finishes are the leaderboard's
+    record of that driver (results/leaderboard.json, written by another command)."""
+    board = json.loads((ROOT / "results" / "leaderboard.json").read_text())
+    row = next(r for r in board["rows"] if (r["tyre"], r["layout"], r["driver"]) == (4, "awd", "sac-es"))
+    result = cell_rows(4, "awd", tmp_path, iterations=10, every=10, log=lambda *_: None)
+    start = result["points"][0]
+    assert (start["iteration"], start["kind"]) == (0, "iterate")
+    assert start["gap_pct"] == pytest.approx(row["gap_ocp_pct"], abs=1e-9)
+    assert start["robust_finished"] / start["robust_runs"] == pytest.approx(row["robust_finish_rate"])
+    assert [p["iteration"] for p in result["points"]] == [0, 10, result["points"][-1]["iteration"]]
+    assert result["points"][1]["gap_pct"] != start["gap_pct"]  # the gradient moved the driver
+    stamp = (tmp_path / "tyre4_awd" / "tradeoff.json").stat().st_mtime_ns
+    assert cell_rows(4, "awd", tmp_path, iterations=10, every=10, log=lambda *_: None) == result
+    assert (tmp_path / "tyre4_awd" / "tradeoff.json").stat().st_mtime_ns == stamp  # read back, not redone
+    text = to_markdown([result])
+    assert "| 4-awd |" in text and f"{start['robust_finished']}/50" in text
