@@ -55,7 +55,7 @@ SOURCES: dict[str, tuple[str, str | None]] = {
     "leaderboard": ("leaderboard.md", "## Summary"), "seeds": ("seeds.md", None), "training": ("training.md", None),
     "shipped": ("shipped.md", None), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
     "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None), "table4": ("table4.md", None),
-    "reproduction": ("reproduction.md", None),
+    "reproduction": ("reproduction.md", None), "tradeoff": ("tradeoff.md", None),
 }
 
 

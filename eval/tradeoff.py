@@ -34,6 +34,7 @@ from eval.leaderboard import RESULTS, cells_argument  # noqa: E402
 RUNS = Path("runs") / "tradeoff"
 ITERATIONS = 300
 EVERY = 100
+GOAL_PCT = 2.0  # the training goal: a nominal gap within 2 % of the optimum (README, training section)
 
 
 def cell_rows(tyre: int, layout: str, runs: Path = RUNS, iterations: int = ITERATIONS, every: int = EVERY,
@@ -107,11 +108,13 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
         lines.append(f"| {r['tyre']}-{r['layout']} | "
                      + " | ".join(_entry(by_iteration[k]) if k in by_iteration else "-" for k in iterations)
                      + f" | {_entry(kept)} ({kept['iteration']}) |")
-    within = [r for r in rows if any(p["gap_pct"] is not None and p["gap_pct"] <= 2.0 for p in r["points"])]
-    both = [r for r in within if any(p["gap_pct"] is not None and p["gap_pct"] <= 2.0
-                                     and p["robust_finished"] == p["robust_runs"] for p in r["points"])]
-    lines += ["", f"Cells with a measured point within 2 % of the optimum: {len(within)} of {len(rows)}; of those, "
-              f"with a point within 2 % that also finishes the whole robustness set: {len(both)}."]
+    def fast(p: dict[str, Any]) -> bool:
+        return p["gap_pct"] is not None and p["gap_pct"] <= GOAL_PCT
+
+    within = [r for r in rows if any(fast(p) for p in r["points"])]
+    both = [r for r in within if any(fast(p) and p["robust_finished"] == p["robust_runs"] for p in r["points"])]
+    lines += ["", f"Cells with a measured point within {GOAL_PCT:g} % of the optimum: {len(within)} of {len(rows)}; "
+              f"of those, with such a point that also finishes the whole robustness set: {len(both)}."]
     return "\n".join(lines) + "\n"
 
 
