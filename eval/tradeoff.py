@@ -113,8 +113,16 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
 
     within = [r for r in rows if any(fast(p) for p in r["points"])]
     both = [r for r in within if any(fast(p) and p["robust_finished"] == p["robust_runs"] for p in r["points"])]
+    def robust_gain(r: dict[str, Any]) -> bool:
+        start = next(p for p in r["points"] if p["iteration"] == 0)
+        return any(p["gap_pct"] is not None and start["gap_pct"] is not None and p["gap_pct"] < start["gap_pct"]
+                   and p["robust_finished"] == p["robust_runs"] for p in r["points"] if p["iteration"] > 0)
+
+    gained = [f"{r['tyre']}-{r['layout']}" for r in rows if robust_gain(r)]
     lines += ["", f"Cells with a measured point within {GOAL_PCT:g} % of the optimum: {len(within)} of {len(rows)}; "
-              f"of those, with such a point that also finishes the whole robustness set: {len(both)}."]
+              f"of those, with such a point that also finishes the whole robustness set: {len(both)}. Cells with a "
+              f"later point nearer the optimum than iteration 0 that still finishes the whole set: {len(gained)}"
+              + (f" ({', '.join(gained)})." if gained else ".")]
     return "\n".join(lines) + "\n"
 
 
