@@ -15,10 +15,11 @@ lambda_k = A_k^T lambda_{k+1} + C_k^T c_k, where A_k, B_k are the step's Jacobia
 every g_k. A run that did not finish contributes its edge term only (its time is not defined). Tested against
 central differences of the env's own runs (tests/test_gradient.py).
 
-Findings (README, "What moved the gap"): from the shipped drivers, descending the nominal-model cost (the Table 3
-start and randomised starts) brought some cells much nearer the optimum in a few CPU-minutes, while the drivers
-left the road in runs of the robustness set that the ES drivers finish; with the robust training starts of the ES
-stage the gradient made the nominal time worse. So this is a tool and an option, not a stage of ``train.py``.
+Findings (README, "What moved the gap"; ``python -m eval.tradeoff``, results/tradeoff.md): from the shipped
+drivers, descending the nominal-model cost (the Table 3 start and randomised starts) brought most cells nearer the
+optimum in a few CPU-minutes, while the faster iterates mostly left the road in runs of the robustness set that
+the ES drivers finish; with the robust training starts of the ES stage in the batch the gradient kept no faster
+iterate that finished every validation case. So this is a tool, not a stage of ``train.py``.
 """
 
 from __future__ import annotations
