@@ -44,7 +44,7 @@ from uturn_env.simulate import N_SIM
 from uturn_env.vector import UTurnVectorEnv
 
 from .config import cpu_time, repo_relative
-from .finetune import ActorVector, Adam
+from .finetune import ActorVector, Adam, ESConfig, validation_cases
 
 EDGE_OBS = (12, 13)  # rear and front axle offset / half-width (UTurnEnv observation table)
 CHECKPOINT = "grad_state.npz"
@@ -199,7 +199,9 @@ class GradConfig:
     ``random_starts`` randomised starts (``RANDOM_START``) of the cell's own model; the runs' mean cost is descended
     with Adam (``lr``). Every ``eval_every`` iterations the weights are evaluated as the ES stage does (nominal
     start and ``eval_starts`` seeded randomised starts) and the best kept (finish everything first, then the
-    nominal time)."""
+    nominal time). With ``robust_validation`` the evaluations are the ES stage's instead (``eval_starts`` cases
+    drawn from the test envelope and the 8 corners of the training box, :func:`agents.finetune.validation_cases`):
+    only an iterate that finishes all of them can replace the start."""
 
     iterations: int = 300
     lr: float = 1e-4
@@ -209,6 +211,7 @@ class GradConfig:
     eval_every: int = 10
     eval_starts: int = 20
     seed: int = 0
+    robust_validation: bool = False
 
     def check(self) -> None:
         for name in ("iterations", "eval_every", "random_starts"):
@@ -219,6 +222,8 @@ class GradConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not isinstance(self.robust_validation, bool):
+            raise ValueError(f"robust_validation must be true or false, got {self.robust_validation!r}")
         if not (isinstance(self.edge_margin, (int, float)) and 0 <= self.edge_margin < 1):
             raise ValueError(f"edge_margin must be in [0, 1), got {self.edge_margin!r}")
 
@@ -270,9 +275,12 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
             np.save(buffer, weights)
             write_atomic(out / SNAPSHOTS / f"{iteration}.npy", buffer.getvalue())
 
+    cases = (validation_cases(cfg.eval_starts, corners=ESConfig().training_envelope()) if cfg.robust_validation
+             else None)
+
     def evaluate_theta(weights: np.ndarray) -> dict[str, Any]:
         driver.policy.actor.load_state_dict(vector.state_dict(weights))
-        return evaluate(PolicyDriver(driver.policy), driver.config, cfg.eval_starts)
+        return evaluate(PolicyDriver(driver.policy), driver.config, cfg.eval_starts, cases=cases)
 
     if start == 0:
         result = evaluate_theta(theta)
@@ -343,7 +351,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", required=True, help="run folder")
     parser.add_argument("--resume", action="store_true")
     for f in fields(GradConfig):
-        parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
+        if isinstance(f.default, bool):
+            parser.add_argument("--" + f.name.replace("_", "-"), action=argparse.BooleanOptionalAction,
+                                default=f.default)
+        else:
+            parser.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=f.default)
     args = parser.parse_args(argv)
     config = GradConfig(**{f.name: getattr(args, f.name) for f in fields(GradConfig)})
     t0 = time.perf_counter()

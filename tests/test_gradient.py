@@ -121,3 +121,5 @@ def test_bad_settings_are_named():
         GradConfig(edge_margin=1.5).check()
     with pytest.raises(ValueError, match="iterations must be an integer >= 1, got 0"):
         GradConfig(iterations=0).check()
+    with pytest.raises(ValueError, match="robust_validation must be true or false, got 'yes'"):
+        GradConfig(robust_validation="yes").check()  # type: ignore[arg-type]
