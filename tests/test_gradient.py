@@ -26,17 +26,15 @@ def setup():
 
 
 def _start(vec):
-    vec.reset(seed=[11, 12, 13, 14], options=RANDOM_START)
-    nominal = UTurnVectorEnv(1, tyre=CELL[0], layout=CELL[1])
-    nominal.reset()
-    vec._z[0], vec._obs[0] = nominal._z[0], nominal._obs[0]
-    return vec._z.copy(), vec._obs.copy()
+    vec.reset(seed=[10, 11, 12, 13], options={**RANDOM_START, "reset_mask": np.array([False, True, True, True])})
+    return vec.reset(options={"reset_mask": np.array([True, False, False, False])})[0]  # car 0: the Table 3 start
 
 
 def test_step_jacobians_match_central_differences(setup):
     vector, theta, vec, derivatives = setup
-    z0, o0 = _start(vec)
+    first = _start(vec)
     runs = drive(vec, vector.split(theta))
+    np.testing.assert_array_equal(runs.X[0], first)  # the actor starts from what the env's reset reported
     picks = [(k, b) for k in (5, 40, 80, 120) for b in range(2)]
     z = np.array([runs.Z[k, b] for k, b in picks])
     a = np.array([runs.A[k, b] for k, b in picks])
@@ -77,10 +75,9 @@ def test_policy_gradient_matches_central_differences(setup):
     the central difference of the same runs driven again with the perturbed weights."""
     vector, theta, vec, derivatives = setup
     cfg = GradConfig(edge_margin=0.3)  # an edge term that is active on these runs, so it is checked too
-    z0, o0 = _start(vec)
 
     def cost(weights):
-        vec._z[:], vec._obs[:] = z0, o0
+        _start(vec)
         runs = drive(vec, vector.split(weights))
         return runs, policy_gradient(runs, vector.split(weights), derivatives, vec.control_period, vec.road.length,
                                      1.0, cfg.edge_margin, cfg.edge_weight)

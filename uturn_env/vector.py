@@ -83,6 +83,12 @@ class UTurnVectorEnv(VectorEnv):
         """(N, 14): the 14 states of every car, MODEL.md order, SI units (a copy)."""
         return self._z[:, :N_STATES].copy()
 
+    @property
+    def simulated_states(self) -> np.ndarray:
+        """(N, 16): what the integrator steps for every car, the 14 states followed by the driver's steer [rad] and
+        torque [m] (a copy; :mod:`uturn_env.derivatives` takes these)."""
+        return self._z.copy()
+
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Reset all cars. ``seed``: an int (car i gets seed + i), a list of N seeds, or None.
