@@ -98,7 +98,7 @@ def drive(vec: UTurnVectorEnv, layers: list[tuple[np.ndarray, np.ndarray]], nois
     O = np.zeros((steps + 1, n_cars, OBSERVATION_SIZE))
     X = np.zeros((steps, n_cars, OBSERVATION_SIZE))
     A = np.zeros((steps, n_cars, 2))
-    Z[0] = vec.simulated_states
+    Z[0] = vec.sim_states
     O[0] = integrator.observe(Z[0])  # what the env's reset reported
     end, code_end, frac_end = np.full(n_cars, -1), np.full(n_cars, float(RUNNING)), np.ones(n_cars)
     z_out, obs, code, frac = (np.empty((n_cars, N_SIM)), np.empty((n_cars, OBSERVATION_SIZE)), np.empty(n_cars),

@@ -84,7 +84,7 @@ class UTurnVectorEnv(VectorEnv):
         return self._z[:, :N_STATES].copy()
 
     @property
-    def simulated_states(self) -> np.ndarray:
+    def sim_states(self) -> np.ndarray:
         """(N, 16): what the integrator steps for every car, the 14 states followed by the driver's steer [rad] and
         torque [m] (a copy; :mod:`uturn_env.derivatives` takes these)."""
         return self._z.copy()
