@@ -11,7 +11,7 @@ and 13, the road is [-1, 1]) over ``1 - edge_margin``. Its gradient follows the 
 (:func:`policy_gradient`): with lambda_k = dcost/dz_k, g_k = B_k^T lambda_{k+1} the cotangent of the action at
 step k and c_k the cotangent of the observation (its edge term plus the actor's input-vector product of g_k),
 lambda_k = A_k^T lambda_{k+1} + C_k^T c_k, where A_k, B_k are the step's Jacobians and C_k the observation's
-(:class:`uturn_env.derivatives.StepDerivatives`); the weight gradient sums the actor's weight-vector products of
+(:class:`uturn_env.jacobians.StepJacobians`); the weight gradient sums the actor's weight-vector products of
 every g_k. A run that did not finish contributes its edge term only (its time is not defined). Tested against
 central differences of the env's own runs (tests/test_gradient.py).
 
@@ -36,10 +36,10 @@ from typing import Any
 import numpy as np
 
 from uturn_env import RANDOM_START
-from uturn_env.derivatives import StepDerivatives
 from uturn_env.dynamics import SS
 from uturn_env.episode import FINISHED, OBSERVATION_SIZE, RUNNING
 from uturn_env.files import write_atomic
+from uturn_env.jacobians import StepJacobians
 from uturn_env.simulate import N_SIM
 from uturn_env.vector import UTurnVectorEnv
 
@@ -134,7 +134,7 @@ def edge_cost(O: np.ndarray, valid: np.ndarray, margin: float, weight: float) ->
     return cost, grad
 
 
-def policy_gradient(runs: Rollouts, layers: list[tuple[np.ndarray, np.ndarray]], derivatives: StepDerivatives,
+def policy_gradient(runs: Rollouts, layers: list[tuple[np.ndarray, np.ndarray]], jacobians: StepJacobians,
                     dt: float, length: float, time_weight: np.ndarray | float = 1.0, edge_margin: float = 0.05,
                     edge_weight: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """(d sum of the runs' costs / d weights as one flat vector in :class:`ActorVector` order, the runs' costs).
@@ -147,9 +147,9 @@ def policy_gradient(runs: Rollouts, layers: list[tuple[np.ndarray, np.ndarray]],
     step_rows = np.nonzero(np.arange(n)[:, None] < ends[None, :])
     state_rows = np.nonzero(np.arange(n + 1)[:, None] <= ends[None, :])
     jac_z, jac_a = np.zeros((n, n_cars, N_SIM, N_SIM)), np.zeros((n, n_cars, N_SIM, 2))
-    jac_z[step_rows], jac_a[step_rows] = derivatives.step(Z[step_rows], A[step_rows])
+    jac_z[step_rows], jac_a[step_rows] = jacobians.step(Z[step_rows], A[step_rows])
     jac_o = np.zeros((n + 1, n_cars, OBSERVATION_SIZE, N_SIM))
-    jac_o[state_rows] = derivatives.observation(Z[state_rows])
+    jac_o[state_rows] = jacobians.observation(Z[state_rows])
     valid = np.arange(n + 1)[:, None] <= ends[None, :]
     edge, d_obs = edge_cost(O, valid, edge_margin, edge_weight)
     # the finish time T = dt (end - 1) + dt (L - s0) / (s1 - s0), s0, s1 the ss before and after the last step
@@ -266,7 +266,7 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
     write_atomic(out / "grad.json", json.dumps({"source": str(repo_relative(Path(source))), **asdict(cfg)}, indent=2))
     kwargs = driver.config.env_kwargs()
     nominal, randomised = UTurnVectorEnv(1, **kwargs), UTurnVectorEnv(max(cfg.random_starts, 1), **kwargs)
-    derivatives = StepDerivatives.from_env(nominal)
+    jacobians = StepJacobians.from_env(nominal)
     dt, length = nominal.control_period, nominal.road.length
     c0 = cpu_time()
 
@@ -301,7 +301,7 @@ def finetune_gradient(source: str | Path, out: str | Path, config: GradConfig | 
         total, costs, count = np.zeros_like(theta), [], 0
         for vec, weight in groups:
             runs = drive(vec, layers)
-            grad, cost = policy_gradient(runs, layers, derivatives, dt, length, weight, cfg.edge_margin,
+            grad, cost = policy_gradient(runs, layers, jacobians, dt, length, weight, cfg.edge_margin,
                                          cfg.edge_weight)
             total += grad
             costs.append(cost)

@@ -7,7 +7,7 @@ from agents import model_folder
 from agents.finetune import ActorVector
 from agents.gradient import GradConfig, drive, policy_gradient
 from uturn_env import RANDOM_START
-from uturn_env.derivatives import StepDerivatives
+from uturn_env.jacobians import StepJacobians
 from uturn_env.simulate import N_SIM
 from uturn_env.vector import UTurnVectorEnv
 
@@ -22,7 +22,7 @@ def setup():
     vector = ActorVector(driver.policy.actor.state_dict())
     theta = vector.flatten(driver.policy.actor.state_dict())
     vec = UTurnVectorEnv(4, **driver.config.env_kwargs())
-    return vector, theta, vec, StepDerivatives.from_env(vec)
+    return vector, theta, vec, StepJacobians.from_env(vec)
 
 
 def _start(vec):
@@ -31,15 +31,15 @@ def _start(vec):
 
 
 def test_step_jacobians_match_central_differences(setup):
-    vector, theta, vec, derivatives = setup
+    vector, theta, vec, jacobians = setup
     first = _start(vec)
     runs = drive(vec, vector.split(theta))
     np.testing.assert_array_equal(runs.X[0], first)  # the actor starts from what the env's reset reported
     picks = [(k, b) for k in (5, 40, 80, 120) for b in range(2)]
     z = np.array([runs.Z[k, b] for k, b in picks])
     a = np.array([runs.A[k, b] for k, b in picks])
-    jz, ja = derivatives.step(z, a)
-    jo = derivatives.observation(z)
+    jz, ja = jacobians.step(z, a)
+    jo = jacobians.observation(z)
     integ = vec.integrator
 
     def control(zz, aa):
@@ -73,13 +73,13 @@ def test_step_jacobians_match_central_differences(setup):
 def test_policy_gradient_matches_central_differences(setup):
     """The analytic gradient of the runs' summed cost (times plus edge term) along random weight directions equals
     the central difference of the same runs driven again with the perturbed weights."""
-    vector, theta, vec, derivatives = setup
+    vector, theta, vec, jacobians = setup
     cfg = GradConfig(edge_margin=0.3)  # an edge term that is active on these runs, so it is checked too
 
     def cost(weights):
         _start(vec)
         runs = drive(vec, vector.split(weights))
-        return runs, policy_gradient(runs, vector.split(weights), derivatives, vec.control_period, vec.road.length,
+        return runs, policy_gradient(runs, vector.split(weights), jacobians, vec.control_period, vec.road.length,
                                      1.0, cfg.edge_margin, cfg.edge_weight)
 
     runs, (grad, base) = cost(theta)
@@ -120,3 +120,18 @@ def test_bad_settings_are_named():
         GradConfig(iterations=0).check()
     with pytest.raises(ValueError, match="robust_validation must be true or false, got 'yes'"):
         GradConfig(robust_validation="yes").check()  # type: ignore[arg-type]
+
+
+def test_no_submodule_hides_a_name_the_package_exports():
+    """A submodule named like one of the package's exports (``uturn_env.derivatives``, the model's right-hand side)
+    replaces that name on the package once imported: it did, when the step Jacobians' module had that name and the
+    tests that called the function failed after this file had run."""
+    import importlib
+    import pkgutil
+
+    import uturn_env
+
+    exported = {name: getattr(uturn_env, name) for name in uturn_env.__all__}
+    for module in pkgutil.walk_packages(uturn_env.__path__, "uturn_env."):
+        importlib.import_module(module.name)
+    assert {name: getattr(uturn_env, name) for name in uturn_env.__all__} == exported

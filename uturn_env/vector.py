@@ -86,7 +86,7 @@ class UTurnVectorEnv(VectorEnv):
     @property
     def sim_states(self) -> np.ndarray:
         """(N, 16): what the integrator steps for every car, the 14 states followed by the driver's steer [rad] and
-        torque [m] (a copy; :mod:`uturn_env.derivatives` takes these)."""
+        torque [m] (a copy; :mod:`uturn_env.jacobians` takes these)."""
         return self._z.copy()
 
     def reset(self, *, seed: int | list[int | None] | None = None,

@@ -1,6 +1,6 @@
 """Derivatives of the env's control step, for gradient-based policy search through the simulator.
 
-:class:`StepDerivatives` gives, for a batch of cars, the Jacobians of one env control step
+:class:`StepJacobians` gives, for a batch of cars, the Jacobians of one env control step
 ``z' = F(z, a)`` (the driver rates from the action, the RK4 substeps, the engine power cap at the end of the step:
 :meth:`uturn_env.simulate.Integrator.control`) with respect to the simulated state ``z`` (16: the 14 states and
 the driver's steer and torque) and the action ``a`` (2), and the Jacobian of the clipped observation (27) with
@@ -70,23 +70,23 @@ def _own_digest() -> str:
 def _library(model: Model, road: Road, dt: float, substeps: int) -> Path:
     # the env's model key (model, road, step, the generating sources) and this module's source: an edited
     # derivative never meets a stale library
-    key = hashlib.sha256(repr(("derivatives", _model_key(model, road, dt, dt / substeps, "libm"), substeps,
+    key = hashlib.sha256(repr(("jacobians", _model_key(model, road, dt, dt / substeps, "libm"), substeps,
                                DERIVATIVE_FLAGS, _own_digest())).encode()).hexdigest()[:20]
-    target = cache_dir() / f"uturn_derivatives_{key}.so"
+    target = cache_dir() / f"uturn_jacobians_{key}.so"
     if not target.exists():
         import casadi as ca
 
         with tempfile.TemporaryDirectory() as tmp:
-            gen = ca.CodeGenerator("uturn_derivatives.c", {"with_header": False})
+            gen = ca.CodeGenerator("uturn_jacobians.c", {"with_header": False})
             for fun in derivative_functions(model, road, dt, substeps):
                 gen.add(fun)
             gen.generate(tmp + os.sep)
-            source = (Path(tmp) / "uturn_derivatives.c").read_text()
+            source = (Path(tmp) / "uturn_jacobians.c").read_text()
         build_library(source, target, flags=DERIVATIVE_FLAGS)
     return target
 
 
-class StepDerivatives:
+class StepJacobians:
     """Batched Jacobians of the control step of one model (module docstring). ``from_env(env)`` for an env's
     (single or batched) step."""
 
@@ -102,7 +102,7 @@ class StepDerivatives:
         self._maps: dict[tuple[str, int], Any] = {}
 
     @classmethod
-    def from_env(cls, env: Any) -> StepDerivatives:
+    def from_env(cls, env: Any) -> StepJacobians:
         integrator = env.unwrapped.integrator if hasattr(env, "unwrapped") else env.integrator
         return cls(integrator.model, integrator.road, integrator.dt, integrator.substeps)
 
