@@ -347,7 +347,8 @@ def _row(iteration: int, result: dict[str, Any], cost: float, cpu: float) -> dic
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m agents.gradient", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--from", dest="source", required=True, help="driver folder to start from")
     parser.add_argument("--out", required=True, help="run folder")
     parser.add_argument("--resume", action="store_true")
