@@ -101,8 +101,9 @@ def drive(vec: UTurnVectorEnv, layers: list[tuple[np.ndarray, np.ndarray]], nois
     Z[0] = vec.sim_states
     O[0] = integrator.observe(Z[0])  # what the env's reset reported
     end, code_end, frac_end = np.full(n_cars, -1), np.full(n_cars, float(RUNNING)), np.ones(n_cars)
-    z_out, obs, code, frac = (np.empty((n_cars, N_SIM)), np.empty((n_cars, OBSERVATION_SIZE)), np.empty(n_cars),
-                              np.empty(n_cars))
+    # buffers allocated once: the integrator caches their addresses (a fresh view per step would miss that cache)
+    z_in, a_in, z_out, obs, code, frac = (np.empty((n_cars, N_SIM)), np.empty((n_cars, 2)), np.empty((n_cars, N_SIM)),
+                                          np.empty((n_cars, OBSERVATION_SIZE)), np.empty(n_cars), np.empty(n_cars))
     running, hidden, k = np.ones(n_cars, dtype=bool), [], 0
     for k in range(steps):
         X[k] = O[k].astype(np.float32)
@@ -110,7 +111,8 @@ def drive(vec: UTurnVectorEnv, layers: list[tuple[np.ndarray, np.ndarray]], nois
             X[k] += noise[k]
         A[k], acts = actor_forward(layers, X[k])
         hidden.append(acts)
-        integrator.control(np.ascontiguousarray(Z[k]), np.ascontiguousarray(A[k]), z_out, obs, code, frac)
+        z_in[:], a_in[:] = Z[k], A[k]
+        integrator.control(z_in, a_in, z_out, obs, code, frac)
         z_out[~running], obs[~running] = Z[k][~running], O[k][~running]
         Z[k + 1], O[k + 1] = z_out, obs
         ended = running & (code != RUNNING)
@@ -215,10 +217,10 @@ class GradConfig:
     robust_validation: bool = False
 
     def check(self) -> None:
-        for name in ("iterations", "eval_every", "random_starts"):
+        for name, least in (("iterations", 1), ("eval_every", 1), ("random_starts", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < (0 if name == "random_starts" else 1):
-                raise ValueError(f"{name} must be an integer >= {0 if name == 'random_starts' else 1}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
         for name in ("lr", "edge_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):

@@ -139,8 +139,11 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("iterations", "every", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if args.iterations % args.every or args.every % 10:
-        p.error(f"--every must be a multiple of 10 (the evaluation period) and divide --iterations, got "
+    from agents.gradient import GradConfig
+
+    period = GradConfig().eval_every
+    if args.iterations % args.every or args.every % period:
+        p.error(f"--every must be a multiple of {period} (the evaluation period) and divide --iterations, got "
                 f"--every {args.every} --iterations {args.iterations}")
     if args.jobs == 1:
         rows = [cell_rows(t, lay, args.runs, args.iterations, args.every) for t, lay in cells]

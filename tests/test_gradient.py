@@ -1,5 +1,7 @@
 """The env step's derivatives and the analytic policy gradient, against central differences of the env itself."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -101,7 +103,7 @@ def test_resumed_run_equals_one_run(tmp_path):
     source = model_folder(*CELL, "sac-es")
     config = GradConfig(iterations=4, eval_every=2, eval_starts=1, random_starts=1)
     finetune_gradient(source, tmp_path / "one", config, log=lambda *_: None)
-    finetune_gradient(source, tmp_path / "two", GradConfig(**{**config.__dict__, "iterations": 2}), log=lambda *_: None)
+    finetune_gradient(source, tmp_path / "two", replace(config, iterations=2), log=lambda *_: None)
     finetune_gradient(source, tmp_path / "two", config, resume=True, log=lambda *_: None)
     one, two = np.load(tmp_path / "one" / CHECKPOINT), np.load(tmp_path / "two" / CHECKPOINT)
     assert int(two["iteration"]) == 4
