@@ -406,6 +406,15 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
     return best
 
 
+def _stage_record(checkpoint: Path) -> dict[str, float]:
+    """CPU seconds (carried over resumes; the evaluations included), env steps and episodes of an ES stage."""
+    if not checkpoint.exists():  # a stage of 0 iterations
+        return {"cpu_seconds": 0.0, "env_steps": 0, "episodes": 0}
+    with np.load(checkpoint) as data:
+        return {"cpu_seconds": float(data["cpu"]), "env_steps": int(data["env_steps"]),
+                "episodes": int(data["episodes"])}
+
+
 def _npy(array: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     np.save(buffer, array)
@@ -490,6 +499,7 @@ def estimator_stage(out: Path, config: TrainConfig, adapt: AdaptConfig, vector: 
     targets: list[np.ndarray] = []
     for round_ in range(adapt.rounds):
         saved = out / f"estimator{round_}.npz"
+        c0 = cpu_time()
         x, y = collect(config, adapt, vector, theta, estimator, round_)
         windows.append(x)
         targets.append(y)
@@ -501,7 +511,7 @@ def estimator_stage(out: Path, config: TrainConfig, adapt: AdaptConfig, vector: 
         epochs = adapt.epochs if round_ == 0 else max(adapt.epochs // 2, 1)
         estimator, mse = fit(np.concatenate(windows), np.concatenate(targets), adapt, estimator, epochs, round_)
         error = np.sqrt(((mlp(estimator, x, False) - y) ** 2).mean(axis=0))
-        arrays: dict[str, Any] = {"mse": mse, "rmse": error}
+        arrays: dict[str, Any] = {"mse": mse, "rmse": error, "cpu": cpu_time() - c0}
         for i, (w, b) in enumerate(estimator):
             arrays[f"w{i}"], arrays[f"b{i}"] = w, b
         buffer = io.BytesIO()
@@ -541,22 +551,19 @@ def adapt(source: str | Path, out: str | Path, config: AdaptConfig | None = None
                                                 "settings": asdict(adapt_config)}, indent=2))
     vector, theta = extended_actor(sac.policy.actor.state_dict())
     runner = Runner(sac.config, adapt_config)
-    stages: dict[str, dict[str, float]] = {}
     c0, w0 = cpu_time(), time.perf_counter()
     theta = es_stage("privileged", out, runner, vector, theta, adapt_config.privileged_iterations, None, resume, log)
-    stages["privileged"] = {"cpu_seconds": cpu_time() - c0, "env_steps": runner.env_steps}
-    c1 = cpu_time()
     estimator = estimator_stage(out, sac.config, adapt_config, vector, theta, resume, log)
-    stages["estimator"] = {"cpu_seconds": cpu_time() - c1}
-    c2, steps = cpu_time(), runner.env_steps
-    runner.env_steps = 0
+    runner.env_steps = runner.episodes = 0
     theta = es_stage("student", out, runner, vector, theta, adapt_config.student_iterations, estimator, resume, log)
-    stages["student"] = {"cpu_seconds": cpu_time() - c2, "env_steps": runner.env_steps}
-    runner.env_steps += steps
+    stages = {name: _stage_record(out / f"{name}.npz") for name in ("privileged", "student")}
+    stages["estimator"] = {"cpu_seconds": sum(float(np.load(out / f"estimator{r}.npz")["cpu"])
+                                              for r in range(adapt_config.rounds))}
     driver = AdaptiveDriver(actor_layers_of(vector, theta), estimator, adapt_config.history)
     result = runner.evaluate(driver, stop_on_fail=False)
     meta = {"command": command, "source": str(repo_relative(Path(source))), "variant": "adaptive",
             "settings": asdict(adapt_config), "stages": stages,
+            "cpu_seconds": sum(v["cpu_seconds"] for v in stages.values()),
             "cpu_seconds_this_process": cpu_time() - c0, "wall_seconds_this_process": time.perf_counter() - w0,
             "result": result}
     driver.save(out / "driver", sac.config, meta)
