@@ -11,6 +11,8 @@ at this actor), and the adaptive driver (the student), which sees only the obser
 from the run's meta.
 
 A finished cell's rows are kept in its run folder (``adaptation.json``) and not redone; a killed run resumes.
+The adaptive drivers of the run folders also go on the leaderboard as a plug-in (the cells without a run are
+left out): ``python -m eval.leaderboard --driver adaptive=eval.adaptation:driver --cells 4-rwd --out /tmp/board``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,15 @@ from eval.leaderboard import RESULTS, cells_argument  # noqa: E402
 RUNS = Path("runs") / "adaptive"
 DRAW = 200
 GOAL_PCT = 2.0  # the training goal: a nominal gap within 2 % of the optimum (README, training section)
+
+
+def driver(tyre: int, layout: str) -> Any:
+    """The adaptive driver of ``runs/adaptive/<cell>/driver`` (a leaderboard plug-in factory), or None."""
+    from agents.adaptive import DRIVER_FILE, AdaptiveDriver
+    from uturn_env.paper import cell_name
+
+    folder = RUNS / cell_name(tyre, layout) / "driver"
+    return AdaptiveDriver.load(folder) if (folder / DRIVER_FILE).exists() else None
 
 
 def cell_rows(tyre: int, layout: str, runs: Path = RUNS, draw: int = DRAW, log: Any = print,

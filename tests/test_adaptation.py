@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import eval.adaptation
 from agents.adaptive import AdaptConfig, AdaptiveDriver
 from eval.adaptation import cell_rows, to_markdown
 from uturn_env import UTurnEnv
@@ -17,7 +18,7 @@ SMALL = AdaptConfig(privileged_iterations=10, student_iterations=10, rounds=1, c
                     epochs=1, validation=2, population=4, starts=2, model_pool=2)
 
 
-def test_rows_are_the_drivers_as_they_drive_and_are_not_redone(tmp_path):
+def test_rows_are_the_drivers_as_they_drive_and_are_not_redone(tmp_path, monkeypatch):
     """The shipped row is the leaderboard's record of that driver (results/leaderboard.json, another command);
     the adaptive row is the saved driver driven again; a measured cell is read back."""
     board = json.loads((ROOT / "results" / "leaderboard.json").read_text())
@@ -35,3 +36,8 @@ def test_rows_are_the_drivers_as_they_drive_and_are_not_redone(tmp_path):
     assert (tmp_path / "tyre4_awd" / "adaptation.json").stat().st_mtime_ns == stamp  # read back, not redone
     text = to_markdown([result])
     assert "| 4-awd |" in text and f"{shipped['robustness_finished']}/50" in text
+    # the leaderboard plug-in factory: the run's driver in its cell, None elsewhere
+    monkeypatch.setattr(eval.adaptation, "RUNS", tmp_path)
+    plugin = eval.adaptation.driver(4, "awd")
+    assert rollout(UTurnEnv(4, "awd"), plugin, seed=0).time == run.time
+    assert eval.adaptation.driver(1, "awd") is None
