@@ -53,7 +53,6 @@ from uturn_env.vector import UTurnVectorEnv
 
 from .config import TrainConfig, cpu_time, load_config, repo_relative
 from .finetune import (
-    UNFINISHED_COST,
     ActorVector,
     Adam,
     BatchedActor,
@@ -63,6 +62,7 @@ from .finetune import (
     iteration_starts,
     mine_hard_cases,
     training_models,
+    unfinished_cost,
     validation_cases,
     with_hard_cases,
 )
@@ -255,7 +255,7 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
         ok = ended & (code == FINISHED)
         cost[cars[ok]] = times[ok]
         failed = ended & ~ok
-        cost[cars[failed]] = UNFINISHED_COST - 10.0 * np.clip(state[failed, SS] / vec.road.length, 0.0, 1.0)
+        cost[cars[failed]] = unfinished_cost(state[failed, SS], vec.road.length)
         finished[cars[ok]] = True
         active[cars[ended]] = False
     if nearest_out is not None:

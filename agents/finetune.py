@@ -136,6 +136,12 @@ class BatchedActor:
             return h.tanh_().numpy()
 
 
+def unfinished_cost(ss: np.ndarray, length: float) -> np.ndarray:
+    """The cost of runs that ended before the finish at ``ss`` [m]: ``UNFINISHED_COST`` - 10 s x the share of the
+    road (``length``) covered, so worse than any finish and better the further the car got."""
+    return UNFINISHED_COST - 10.0 * np.clip(ss / length, 0.0, 1.0)
+
+
 def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray, seeds: list[int],
                      options: dict[str, Any] | None = RANDOM_START, obs_noise: float = 0.0,
                      noise_seed: int = 0, batched: BatchedActor | None = None, edge_margin: float = 0.0,
@@ -171,7 +177,7 @@ def population_costs(vec: UTurnVectorEnv, actor: ActorVector, thetas: np.ndarray
         ok = ended & (code == FINISHED)
         cost[cars[ok]] = times[ok] + edge_weight * np.maximum(edge_margin - nearest[cars[ok]], 0.0)
         failed = ended & ~ok
-        cost[cars[failed]] = UNFINISHED_COST - 10.0 * np.clip(state[failed, SS] / vec.road.length, 0.0, 1.0)
+        cost[cars[failed]] = unfinished_cost(state[failed, SS], vec.road.length)
         finished[cars[ok]] = True
         active[cars[ended]] = False
     if nearest_out is not None:
