@@ -56,6 +56,7 @@ SOURCES: dict[str, tuple[str, str | None]] = {
     "shipped": ("shipped.md", None), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
     "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None), "table4": ("table4.md", None),
     "reproduction": ("reproduction.md", None), "tradeoff": ("tradeoff.md", None),
+    "adaptation": ("adaptation.md", None),
 }
 
 
