@@ -167,10 +167,9 @@ class AdaptiveDriver:
     """An actor on (observation, features) with the features from ``estimator`` (layers on the flattened
     :class:`History`), or, for training, given: ``features`` set per run (privileged mode, ``estimator`` None)."""
 
-    def __init__(self, actor: Layers, estimator: Layers | None, history: int, control_period: float = 0.05) -> None:
+    def __init__(self, actor: Layers, estimator: Layers | None, history: int) -> None:
         self.actor, self.estimator, self.history_steps = actor, estimator, history
-        self.control_period = control_period
-        self.config: TrainConfig | None = None
+        self.config: TrainConfig | None = None  # set by load: its control period is the one the driver declares
         self.meta: dict[str, Any] = {}
         self.features = np.zeros(N_FEATURES)
         self.reset()
@@ -275,15 +274,14 @@ class Runner:
         self._vecs: dict[tuple[int, int], UTurnVectorEnv] = {}
         self.env_steps = self.episodes = 0
 
-    def vec(self, model: Perturbation | int, cars: int) -> UTurnVectorEnv:
-        key = (model if isinstance(model, int) else id(model), cars)
-        if key not in self._vecs:
+    def vec(self, model: int, cars: int) -> UTurnVectorEnv:
+        """The batched env of ``cars`` cars of pool model ``model`` (-1: the cell's own car), built once."""
+        if (model, cars) not in self._vecs:
             kwargs = self.config.env_kwargs()
-            perturbation = self.pool[model] if isinstance(model, int) and model >= 0 else model
-            if isinstance(perturbation, Perturbation):
-                kwargs = {**kwargs, **perturbation.env_kwargs(self.config.tyre)}
-            self._vecs[key] = UTurnVectorEnv(cars, **kwargs)
-        return self._vecs[key]
+            if model >= 0:
+                kwargs = {**kwargs, **self.pool[model].env_kwargs(self.config.tyre)}
+            self._vecs[model, cars] = UTurnVectorEnv(cars, **kwargs)
+        return self._vecs[model, cars]
 
     def rollouts(self, vector: ActorVector, thetas: np.ndarray, starts: list[tuple[int, int]],
                  estimator: Layers | None,
