@@ -58,7 +58,7 @@ class SACDriver:
 
 #: Shipped driver families, all but the last pure RL (no optimal-control data in training):
 #: "sac-es" (the default): the SAC actors fine-tuned by evolution strategies on the manoeuvre time
-#: (agents.finetune), in agents/models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in agents/models/;
+#: (agents.finetune; made since the adapt stage: its adaptive ES, agents.adaptive), in agents/models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in agents/models/;
 #: "sac-demo": the OCP-assisted variant, started from demonstrations of the optimum (agents.demos), in
 #: agents/models/sac-demo/.
 VARIANTS = ("sac-es", "sac", "sac-demo")
@@ -78,13 +78,37 @@ def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: P
     return base / cell_name(tyre, get_layout(layout).name)
 
 
-def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> SACDriver:
+#: The weights file of each kind of driver folder: an SAC actor (:class:`SACDriver`) or an adaptive driver
+#: (:class:`agents.adaptive.AdaptiveDriver`, the default drivers made by ``python train.py``).
+WEIGHT_FILES = ("policy.pt", "adaptive.npz")
+
+
+def weights_file(folder: str | Path) -> Path:
+    """The weights file of a driver folder (:data:`WEIGHT_FILES`); FileNotFoundError naming them if it has none."""
+    for name in WEIGHT_FILES:
+        if (Path(folder) / name).is_file():
+            return Path(folder) / name
+    raise FileNotFoundError(f"no trained driver in {folder} (expected {' or '.join(WEIGHT_FILES)} and config.json)")
+
+
+def load_folder(folder: str | Path) -> Any:
+    """The driver of a folder, whichever kind it holds (:func:`weights_file`): observations in, actions out."""
+    if weights_file(folder).name == "policy.pt":
+        return SACDriver(folder)
+    from .adaptive import AdaptiveDriver
+
+    return AdaptiveDriver.load(folder)
+
+
+def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> Any:
     """The shipped driver of a cell: by default the fine-tuned one (``agents/models/sac-es/tyre<T>_<layout>/``),
     with ``variant="sac"`` the SAC actor before fine-tuning (``agents/models/tyre<T>_<layout>/``), with
     ``variant="sac-demo"`` the OCP-assisted one (``agents/models/sac-demo/tyre<T>_<layout>/``). Each folder's
-    ``meta.json`` holds the exact command that made it."""
+    ``meta.json`` holds the exact command that made it. A default driver made by today's ``python train.py`` is an
+    :class:`agents.adaptive.AdaptiveDriver` (call ``reset()`` before each run, as ``uturn_env.evaluation.rollout``
+    does), one made before the adapt stage an :class:`SACDriver` (:func:`load_folder`)."""
     folder = model_folder(tyre, layout, variant)
     if not folder.exists():
         raise FileNotFoundError(f"no shipped {variant} driver for tyre {tyre}, layout {layout!r} "
                                 f"(looked in {folder})")
-    return SACDriver(folder)
+    return load_folder(folder)

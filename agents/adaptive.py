@@ -82,10 +82,15 @@ def model_features(model: Perturbation, envelope: Envelope = ENVELOPE) -> np.nda
 @dataclass
 class AdaptConfig:
     """Settings of one adaptive run (saved as ``adaptive.json``). The ES settings not named here are
-    :class:`agents.finetune.ESConfig`'s defaults (pool, envelope, hard cases, ...), without its plain phase."""
+    :class:`agents.finetune.ESConfig`'s defaults (pool, envelope, hard cases, ...), without its plain phase.
 
-    privileged_iterations: int = 1500
-    student_iterations: int = 500
+    The defaults are the pipeline's adapt stage (``python train.py``, :mod:`agents.pipeline`): 1600 privileged and
+    400 student iterations after the 1200 plain ES iterations keep the heaviest cells inside the 60 CPU-minute
+    budget of a whole run (results/adaptation.md was made from the shipped drivers with 1500 and 500, its rows
+    record their settings)."""
+
+    privileged_iterations: int = 1600
+    student_iterations: int = 400
     history: int = 20
     rounds: int = 3
     collect_models: int = 120
@@ -309,19 +314,27 @@ class Runner:
             self.episodes += vec.num_envs
         return costs, finished
 
-    def evaluate(self, driver: AdaptiveDriver, stop_on_fail: bool = True) -> dict[str, Any]:
-        """Nominal Table 3 time and gap, then the validation cases (stops at the first run not finished)."""
+    def evaluate(self, driver: AdaptiveDriver, stop_on_fail: bool = True,
+                 beat: float | None = None) -> dict[str, Any]:
+        """Nominal Table 3 time and gap, then the validation cases (stops at the first run not finished). With
+        ``beat`` [s] the validation cases are driven only when the nominal run finishes faster than that: a slower
+        driver cannot become the kept one (:func:`kept`), so the same actor is kept; ``validation_finished`` is
+        None then."""
         from .training import optimum_time
 
         nominal = rollout(UTurnEnv(**self.config.env_kwargs()), driver, seed=0)
         time_ = nominal.time if nominal.finished else math.nan
+        best = optimum_time(self.config.tyre, self.config.layout)
+        if beat is not None and not time_ < beat:
+            return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
+                    "validation_finished": None, "validation_cases": len(self.cases),
+                    "termination": nominal.termination}
         finished = 0
         for case in self.cases:
             ok = drive_case(driver, case, self.config)
             finished += ok
             if not ok and stop_on_fail:
                 break
-        best = optimum_time(self.config.tyre, self.config.layout)
         return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
                 "validation_finished": finished, "validation_cases": len(self.cases),
                 "termination": nominal.termination}
@@ -335,8 +348,9 @@ def drive_case(driver: AdaptiveDriver, case: Case, config: TrainConfig) -> bool:
 
 
 def kept(result: dict[str, Any]) -> float:
-    """Higher is better: every validation case finished, then the nominal time (-inf otherwise)."""
-    if result["validation_finished"] < result["validation_cases"] or not math.isfinite(result["time"]):
+    """Higher is better: every validation case finished, then the nominal time (-inf otherwise, and where the cases
+    were not driven)."""
+    if result["validation_finished"] is None or result["validation_finished"] < result["validation_cases"] or not math.isfinite(result["time"]):
         return -math.inf
     return -result["time"]
 
@@ -350,16 +364,18 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
     es, adapt = runner.es, runner.adapt
     state_file, best_file, history_file = out / f"{name}.npz", out / f"{name}_best.npy", out / f"{name}.jsonl"
     adam = Adam(vector.size, es.lr)
-    start, cpu_before = 0, 0.0
+    start, cpu_before, wall_before = 0, 0.0, 0.0
     hard: list[tuple[int, int]] = []
 
     def make_driver(weights: np.ndarray) -> AdaptiveDriver:
         return AdaptiveDriver(actor_layers_of(vector, weights), estimator, adapt.history)
 
+    c0, w0 = cpu_time(), time.perf_counter()  # the first evaluation counts too
     if resume and state_file.exists():
         with np.load(state_file) as data:
             theta, adam.m, adam.v, adam.t = data["theta"], data["m"], data["v"], int(data["t"])
             start, best_score, cpu_before = int(data["iteration"]), float(data["best_score"]), float(data["cpu"])
+            wall_before = float(data["wall"]) if "wall" in data else 0.0
             hard = [(int(m), int(s)) for m, s in data["hard"]]
             runner.env_steps, runner.episodes = int(data["env_steps"]), int(data["episodes"])
         best = np.load(best_file)
@@ -370,7 +386,6 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
         write_atomic(best_file, _npy(best))
         write_atomic(history_file, json.dumps({"iteration": 0, **result, "kept": True}) + "\n")
         log(f"[{name} {0:5d}] {_summary(result)}")
-    c0 = cpu_time()
     for iteration in range(start, iterations):
         if es.hard_cases and iteration % es.eval_every == 0:
             def drive(cases: list[tuple[int, int]], weights: np.ndarray = theta) -> tuple[np.ndarray, ...]:
@@ -385,7 +400,7 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
         costs, finished = runner.rollouts(vector, thetas, starts, estimator)
         theta = theta + adam.step(es_gradient(eps, candidate_costs(costs, starts, es.perturbed_weight), es.sigma))
         if (iteration + 1) % es.eval_every == 0 or iteration + 1 == iterations:
-            result = runner.evaluate(make_driver(theta))
+            result = runner.evaluate(make_driver(theta), beat=-best_score if math.isfinite(best_score) else None)
             better = kept(result) > best_score
             if better:
                 best_score, best = kept(result), theta.copy()
@@ -397,7 +412,8 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
                          + json.dumps(line) + "\n")
             buffer = io.BytesIO()
             np.savez(buffer, theta=theta, m=adam.m, v=adam.v, t=adam.t, iteration=iteration + 1,
-                     best_score=best_score, cpu=cpu, hard=np.array(hard, dtype=np.int64).reshape(-1, 2),
+                     best_score=best_score, cpu=cpu, wall=wall_before + time.perf_counter() - w0,
+                     hard=np.array(hard, dtype=np.int64).reshape(-1, 2),
                      env_steps=runner.env_steps, episodes=runner.episodes)
             write_atomic(state_file, buffer.getvalue())
             log(f"[{name} {iteration + 1:5d}] {_summary(result)}{'  *kept*' if better else ''}")
@@ -405,12 +421,27 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
 
 
 def _stage_record(checkpoint: Path) -> dict[str, float]:
-    """CPU seconds (carried over resumes; the evaluations included), env steps and episodes of an ES stage."""
+    """CPU and wall seconds (carried over resumes, to the last checkpoint; the evaluations included), env steps and
+    episodes of an ES stage."""
     if not checkpoint.exists():  # a stage of 0 iterations
-        return {"cpu_seconds": 0.0, "env_steps": 0, "episodes": 0}
+        return {"cpu_seconds": 0.0, "wall_seconds": 0.0, "env_steps": 0, "episodes": 0}
     with np.load(checkpoint) as data:
-        return {"cpu_seconds": float(data["cpu"]), "env_steps": int(data["env_steps"]),
-                "episodes": int(data["episodes"])}
+        return {"cpu_seconds": float(data["cpu"]), "wall_seconds": float(data["wall"]) if "wall" in data else None,
+                "env_steps": int(data["env_steps"]), "episodes": int(data["episodes"])}
+
+
+def estimator_record(out: Path, adapt: AdaptConfig) -> dict[str, float]:
+    """CPU seconds, env steps and episodes of the estimator stage's rounds (their ``estimator<r>.npz``; a round
+    resumed is counted as first run: its runs are driven again, seeded, and not counted twice)."""
+    record: dict[str, Any] = {"cpu_seconds": 0.0, "wall_seconds": 0.0, "env_steps": 0, "episodes": 0}
+    for r in range(adapt.rounds):
+        with np.load(out / f"estimator{r}.npz") as data:
+            record["cpu_seconds"] += float(data["cpu"])
+            record["wall_seconds"] = None if "wall" not in data or record["wall_seconds"] is None \
+                else record["wall_seconds"] + float(data["wall"])
+            record["env_steps"] += int(data["env_steps"]) if "env_steps" in data else 0
+            record["episodes"] += int(data["episodes"]) if "episodes" in data else 0
+    return record
 
 
 def _npy(array: np.ndarray) -> bytes:
@@ -422,6 +453,8 @@ def _npy(array: np.ndarray) -> bytes:
 def _summary(result: dict[str, Any]) -> str:
     from .training import format_result
 
+    if result["validation_finished"] is None:
+        return f"{format_result(result)}  validation not driven (not faster than the kept one)"
     return (f"{format_result(result)}  validation {result['validation_finished']}/"
             f"{result['validation_cases']}")
 
@@ -448,6 +481,11 @@ def collect(config: TrainConfig, adapt: AdaptConfig, vector: ActorVector, theta:
                          envelope.obs_noise, seeds[0], np.zeros(N_FEATURES) if model is None
                          else model_features(model), estimator, adapt.history, record=record)
     return np.concatenate([x for x, _ in record]), np.concatenate([y for _, y in record])
+
+
+def collected_episodes(adapt: AdaptConfig) -> int:
+    """The runs of one round of :func:`collect` (its env steps are the samples it records, one per car and step)."""
+    return (adapt.collect_models + max(adapt.collect_models // 8, 1)) * adapt.collect_starts
 
 
 COLLECT_SEEDS = (5 * 10**6, 6 * 10**6)  # start seeds of the estimator's runs: outside every other range
@@ -497,7 +535,7 @@ def estimator_stage(out: Path, config: TrainConfig, adapt: AdaptConfig, vector: 
     targets: list[np.ndarray] = []
     for round_ in range(adapt.rounds):
         saved = out / f"estimator{round_}.npz"
-        c0 = cpu_time()
+        c0, w0 = cpu_time(), time.perf_counter()
         x, y = collect(config, adapt, vector, theta, estimator, round_)
         windows.append(x)
         targets.append(y)
@@ -509,7 +547,9 @@ def estimator_stage(out: Path, config: TrainConfig, adapt: AdaptConfig, vector: 
         epochs = adapt.epochs if round_ == 0 else max(adapt.epochs // 2, 1)
         estimator, mse = fit(np.concatenate(windows), np.concatenate(targets), adapt, estimator, epochs, round_)
         error = np.sqrt(((mlp(estimator, x, False) - y) ** 2).mean(axis=0))
-        arrays: dict[str, Any] = {"mse": mse, "rmse": error, "cpu": cpu_time() - c0}
+        arrays: dict[str, Any] = {"mse": mse, "rmse": error, "cpu": cpu_time() - c0,
+                                  "wall": time.perf_counter() - w0, "env_steps": len(y),
+                                  "episodes": collected_episodes(adapt)}
         for i, (w, b) in enumerate(estimator):
             arrays[f"w{i}"], arrays[f"b{i}"] = w, b
         buffer = io.BytesIO()
@@ -555,10 +595,12 @@ def adapt(source: str | Path, out: str | Path, config: AdaptConfig | None = None
     runner.env_steps = runner.episodes = 0
     theta = es_stage("student", out, runner, vector, theta, adapt_config.student_iterations, estimator, resume, log)
     stages = {name: _stage_record(out / f"{name}.npz") for name in ("privileged", "student")}
-    stages["estimator"] = {"cpu_seconds": sum(float(np.load(out / f"estimator{r}.npz")["cpu"])
-                                              for r in range(adapt_config.rounds))}
+    stages["estimator"] = estimator_record(out, adapt_config)
     driver = AdaptiveDriver(actor_layers_of(vector, theta), estimator, adapt_config.history)
+    c1, w1 = cpu_time(), time.perf_counter()
     result = runner.evaluate(driver, stop_on_fail=False)
+    stages["evaluation"] = {"cpu_seconds": cpu_time() - c1, "wall_seconds": time.perf_counter() - w1,
+                            "env_steps": 0, "episodes": 0}  # the final driver on every validation case
     meta = {"command": command, "source": str(repo_relative(Path(source))), "variant": "adaptive",
             "settings": asdict(adapt_config), "stages": stages,
             "cpu_seconds": sum(v["cpu_seconds"] for v in stages.values()),

@@ -1,4 +1,4 @@
-"""``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, then robust ES).
+"""``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, ES, adaptive ES).
 
     python train.py --tyre 4 --layout awd                 # the whole pipeline -> runs/tyre4_awd/driver
     python train.py --tyre 4 --layout awd --candidates 1  # one candidate run instead of screening two
@@ -6,12 +6,13 @@
     python train.py --tyre 4 --layout awd --seed 3        # another seed -> runs/tyre4_awd_seed3
     python train.py --tyre 4 --layout awd --stage sac     # the SAC stage only
     python train.py --tyre 4 --layout awd --stage es --from agents/models/tyre4_awd   # ES on a given driver
+    python train.py --tyre 4 --layout awd --stage adapt --from runs/x/es/last          # the adapt stage alone
     python -m agents.export runs/tyre4_awd                # ship it into agents/models/
 
 ``train.py`` at the top of the repository calls :func:`main`. Stages and folders: see ``agents/pipeline.py``.
 Every field of the SAC configuration (``agents.config.TrainConfig``, whose defaults ``agents/sac.toml`` overrides
-for some cells) and of the ES configuration (``agents.finetune.ESConfig``, prefixed
-``--es-``) is a flag, generated from the dataclasses.
+for some cells), of the ES configuration (``agents.finetune.ESConfig``, prefixed ``--es-``) and of the adapt stage
+(``agents.adaptive.AdaptConfig``, prefixed ``--adapt-``) is a flag, generated from the dataclasses.
 """
 
 from __future__ import annotations
@@ -56,16 +57,17 @@ def _overridden_fields() -> dict[str, list[str]]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .adaptive import AdaptConfig
     from .config import TrainConfig
     from .finetune import ESConfig
-    from .pipeline import Selection
+    from .pipeline import STAGES, Selection
 
     p = argparse.ArgumentParser(prog="python train.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tyre", type=int, default=4, help="road surface: 1 dry, 2 wet, 3 dirt, 4 gravel (default 4)")
     p.add_argument("--layout", default="awd", help="drivetrain: fwd, rwd or awd (default awd)")
-    p.add_argument("--stage", default="all", choices=("all", "sac", "es"), help="which stage(s) to run (default all)")
-    p.add_argument("--from", dest="source", help="with --stage es: the driver folder to fine-tune")
+    p.add_argument("--stage", default="all", choices=("all", *STAGES), help="which stage(s) to run (default all)")
+    p.add_argument("--from", dest="source", help="with --stage es or adapt: the driver folder to start from")
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
     p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (for logs)")
@@ -87,12 +89,18 @@ def build_parser() -> argparse.ArgumentParser:
             es.add_argument(f"--es-{f.name.replace('_', '-')}", dest=f"es_{f.name}", default=None,
                             help=f"(default {_default(f)!r}{', the run seed' if f.name == 'seed' else ''})",
                             **_flag_type(_default(f)))
+    adapt = p.add_argument_group("adapt stage (agents.adaptive.AdaptConfig)")
+    for f in fields(AdaptConfig):
+        adapt.add_argument(f"--adapt-{f.name.replace('_', '-')}", dest=f"adapt_{f.name}", default=None,
+                           help=f"(default {_default(f)!r}{', the run seed' if f.name == 'seed' else ''})",
+                           **_flag_type(_default(f)))
     return p
 
 
-def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, Any]:
-    """Command line -> (arguments, SAC TrainConfig, ESConfig, Selection); exits with status 2 and a clear message
-    on bad values."""
+def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, Any, Any]:
+    """Command line -> (arguments, SAC TrainConfig, ESConfig, Selection, AdaptConfig); exits with status 2 and a
+    clear message on bad values."""
+    from .adaptive import AdaptConfig
     from .config import resolve
     from .finetune import ESConfig
     from .pipeline import Selection
@@ -105,6 +113,9 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, 
         es_values = {k[3:]: v for k, v in values.items() if k.startswith("es_") and v is not None}
         es = ESConfig(**{"seed": sac.seed, **es_values})
         es.check()
+        adapt = AdaptConfig(**{"seed": sac.seed, **{k[6:]: v for k, v in values.items()
+                                                   if k.startswith("adapt_") and v is not None}})
+        adapt.check()
         selection = Selection(**{k[5:]: v for k, v in values.items() if k.startswith("pick_") and v is not None})
         whole = args.stage == "all" and args.source is None
         selection.check(es if whole else None)
@@ -113,18 +124,18 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, 
                              "a stage run is one candidate")
     except (ValueError, TypeError) as err:
         parser.error(str(err))  # exit status 2
-    return args, sac, es, selection
+    return args, sac, es, selection, adapt
 
 
 def main(argv: list[str] | None = None) -> int:
     from .pipeline import STAGES, driver_failed, run, run_name
 
-    args, sac, es, selection = parse(argv)
+    args, sac, es, selection, adapt = parse(argv)
     stages = STAGES if args.stage == "all" else (args.stage,)
     out = args.out or Path("runs") / run_name(sac.tyre, sac.layout, sac.seed)
     try:
         state = run(sac, es, out, stages=stages, source=args.source, resume=args.resume,
-                    progress=not args.no_progress, selection=selection)
+                    progress=not args.no_progress, selection=selection, adapt=adapt)
     except (FileExistsError, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

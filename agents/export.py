@@ -1,10 +1,11 @@
 """Ship a finished pipeline run as the pre-trained drivers of its cell: ``python -m agents.export runs/tyre4_awd``.
 
-Copies what inference needs (policy.pt, config.json, result.json) and the provenance (meta.json with the command,
+Copies what inference needs (the weights: policy.pt or adaptive.npz; config.json, result.json) and the provenance (meta.json with the command,
 CPU and wall seconds per stage, env steps, episodes, git commit, thread settings, package versions; the learning
-curve) of
+curves: ``es.csv`` and, from the adapt stage, ``privileged.jsonl``, ``student.jsonl``) of
 
-* the final driver (``<run>/driver``, the ES stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
+* the final driver (``<run>/driver``: the adapt stage's student, or in a run made before the adapt stage the ES
+  stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
   default driver of ``agents.load``;
 * the SAC stage's kept actor of the same run (``<run>/sac/best``; of a run of several candidates, the kept one's
   ``<run>/seed<k>/sac/best``) to ``agents/models/tyre<T>_<layout>/`` (variant ``sac``).
@@ -24,8 +25,8 @@ from typing import Any
 
 from uturn_env.files import write_atomic
 
-from . import model_folder
-from .pipeline import DRIVER, STATE, driver_failed, kept_folder
+from . import model_folder, weights_file
+from .pipeline import ADAPT, DRIVER, STATE, driver_failed, kept_folder
 
 
 def export(run_dir: Path, models: Path | None = None) -> list[Path]:
@@ -48,19 +49,21 @@ def export(run_dir: Path, models: Path | None = None) -> list[Path]:
     tyre, layout = int(state["tyre"]), str(state["layout"])
     made_in = kept_folder(run_dir, state)  # the kept candidate's stages
     written = []
-    for variant, source, history, extra in (
-            ("sac-es", run_dir / DRIVER, made_in / "es" / "es.csv", {}),
-            ("sac", made_in / "sac" / "best", made_in / "sac" / "eval.csv",
+    for variant, source, histories, extra in (
+            ("sac-es", run_dir / DRIVER, [made_in / "es" / "es.csv", made_in / ADAPT / "privileged.jsonl",
+                                          made_in / ADAPT / "student.jsonl"], {}),
+            ("sac", made_in / "sac" / "best", [made_in / "sac" / "eval.csv"],
              {"variant": "sac", "stage": "sac", "result": meta.get("sac_result"),
               "note": "the SAC-stage actor of the same run; the sac-es driver is this actor after the ES stage"})):
         target = model_folder(tyre, layout, variant, models)
         if target.exists():
             shutil.rmtree(target)
         target.mkdir(parents=True)
-        for name in ("policy.pt", "config.json", "result.json"):
+        for name in (weights_file(source).name, "config.json", "result.json"):
             shutil.copyfile(source / name, target / name)
-        if history.exists():
-            shutil.copyfile(history, target / history.name)
+        for history in histories:
+            if history.exists():
+                shutil.copyfile(history, target / history.name)
         write_atomic(target / "meta.json", json.dumps({**meta, **extra}, indent=2, default=float))
         written.append(target)
     return written

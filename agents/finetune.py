@@ -242,7 +242,7 @@ class ESConfig:
     routines, within 2 ulp; cheaper rollouts, measured side by side in results/bench_trig.txt). The evaluations
     that keep an actor always run in the default env."""
 
-    iterations: int = 4000
+    iterations: int = 1200  # the plain phase only: the pipeline's robust iterations are its adapt stage's
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -341,9 +341,14 @@ LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "e
 #: run resumed with today's larger ``iterations`` goes on exactly as one run of that budget (tested), so it is
 #: made again by ``--resume`` alone. 2500 -> 4000 ES iterations: every one-command run still improved at 2500
 #: (its kept actor from the last 250 iterations), and the extra 1500 keep the heaviest cell under 60 CPU-minutes.
-EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
+#: 4000 -> 1200: the robust iterations moved to the pipeline's adapt stage (agents.pipeline, agents.adaptive).
+EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500, 4000)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
+#: The driver folder of a fine-tuning's last weights (written when its budget is reached; ``best/`` is the kept
+#: actor): where the pipeline's adapt stage starts, continuing the descent as the robust iterations of one ES run
+#: would (the kept actor is the fastest evaluation that finished every validation case, not necessarily the last).
+LAST = "last"
 CONFIRM_SEED_ROOM = 1000  # validation cases (eval_starts, then confirm_cases) have the seeds 1000 .. 1999
 
 
@@ -699,6 +704,8 @@ def finetune(tyre: int, layout: str, out: Path, *, source: str | None = None, co
             _history(out, result)
             log(_line(result, tag))
             checkpoint(iteration + 1)
+            if iteration + 1 == es.iterations:
+                write_driver(out / LAST, vector.state_dict(theta), config_sac, result)
         if progress is not None:
             progress(iteration + 1, es.iterations, result)
     if start_iteration >= es.iterations:

@@ -10,10 +10,22 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    budget (``timesteps``), SAC trains on, ``extend_steps`` at a time, up to ``max_timesteps`` (twice ``timesteps``
    by default). Measured: dirt RWD seed 2 had not finished once after
    80k steps, and its ES then stayed at 0 % finished.
-2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
-   fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
-   from :data:`agents.finetune.TRAINING_ENVELOPE` (``ESConfig.perturbed_weight`` weighs them against the nominal
-   start). Its kept actor is the default driver (variant ``sac-es``).
+2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`):
+   its plain phase (``ESConfig.plain_iterations``, the whole default budget ``ESConfig.iterations``), fitness =
+   manoeuvre time over ``RANDOM_START`` starts on the cell's own car: tens of per cent to a few per cent from the
+   optimum. Its last weights (``es/last/``) go on to the next stage.
+3. ``adapt/``: the adaptive stages of :mod:`agents.adaptive` (:class:`AdaptConfig`) from those weights: the robust
+   ES with the car's model errors as extra actor inputs (privileged), an estimator of those errors from the
+   observations, and the robust ES again with the estimate in the loop (student). Robust: model errors, wide
+   starts and sensor noise drawn from :data:`agents.finetune.TRAINING_ENVELOPE` in every iteration, the nominal
+   time the objective. Its student is the default driver (variant ``sac-es``, an :class:`agents.adaptive.
+   AdaptiveDriver`, ``adaptive.npz``). Why this order: a driver that does not know the car has to be safe on every
+   car of the envelope at once (results/tradeoff.md, results/grip.md); told the car it kept robust iterates
+   nearer the optimum (results/adaptation.md), and the student keeps that with the estimate alone.
+
+Before the adapt stage was the default (``ESConfig.iterations`` 4000, ``EARLIER_DEFAULTS``) the ES stage ran on
+past its plain phase with robust iterations and its kept actor was the driver; ``--stage es`` with
+``--es-iterations 4000`` still makes such a driver.
 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
 steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.
@@ -46,10 +58,11 @@ from typing import Any
 
 from uturn_env.files import write_atomic
 
-from .config import TrainConfig
-from .finetune import CHECKPOINT, ESConfig
+from .adaptive import AdaptConfig
+from .config import TrainConfig, repo_relative
+from .finetune import CHECKPOINT, LAST, ESConfig
 
-STAGES = ("sac", "es")
+STAGES = ("sac", "es", "adapt")
 DRIVER = "driver"
 STATE = "pipeline.json"
 
@@ -109,9 +122,11 @@ def _flag(name: str, value: Any) -> str:
     return f" --{name} {value}"
 
 
-def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None) -> str:
-    """The flags of the SAC and ES settings that differ from what ``python train.py`` uses without them (the
-    cell's defaults of agents/sac.toml, :class:`ESConfig`); the seeds are the run seed's, not flags."""
+def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None,
+                 adapt: AdaptConfig | None = None) -> str:
+    """The flags of the SAC, ES and adapt settings that differ from what ``python train.py`` uses without them (the
+    cell's defaults of agents/sac.toml, :class:`ESConfig`, :class:`AdaptConfig`); the seeds are the run seed's,
+    not flags."""
     from .config import resolve
 
     out = ""
@@ -123,15 +138,19 @@ def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None) -> 
         plain = ESConfig(seed=es.seed)
         out += "".join(_flag("es-" + f.name.replace("_", "-"), getattr(es, f.name)) for f in fields(es)
                        if getattr(es, f.name) != getattr(plain, f.name))
+    if adapt is not None:
+        default_adapt = AdaptConfig(seed=adapt.seed)
+        out += "".join(_flag("adapt-" + f.name.replace("_", "-"), getattr(adapt, f.name)) for f in fields(adapt)
+                       if getattr(adapt, f.name) != getattr(default_adapt, f.name))
     return out
 
 
 def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None,
-                 sac: TrainConfig | None = None, es: ESConfig | None = None) -> str:
-    """The one command that makes a shipped driver, with the flags of whatever ``selection``, ``sac`` and ``es``
-    set away from their defaults (:func:`config_flags`)."""
+                 sac: TrainConfig | None = None, es: ESConfig | None = None, adapt: AdaptConfig | None = None) -> str:
+    """The one command that makes a shipped driver, with the flags of whatever ``selection``, ``sac``, ``es`` and
+    ``adapt`` set away from their defaults (:func:`config_flags`)."""
     return (f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
-            + (selection.flags() if selection else "") + config_flags(sac, es))
+            + (selection.flags() if selection else "") + config_flags(sac, es, adapt))
 
 
 @cache
@@ -183,21 +202,24 @@ def _read_state(run_dir: Path) -> dict[str, Any]:
 
 def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = STAGES,
         source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print,
-        selection: Selection | None = None) -> dict[str, Any]:
+        selection: Selection | None = None, adapt: AdaptConfig | None = None) -> dict[str, Any]:
     """Run (or resume) the pipeline in ``run_dir``; returns ``pipeline.json``'s content. ``stages`` picks stages
-    (``("es",)`` with ``source`` fine-tunes a given driver folder; a stage run is one candidate with the run seed).
-    ``selection`` (default :class:`Selection`) sets the candidates of a whole run. See the module docstring."""
+    (``("es",)`` or ``("adapt",)`` with ``source`` starts from a given driver folder; a stage run is one candidate
+    with the run seed). ``selection`` (default :class:`Selection`) sets the candidates of a whole run, ``adapt``
+    (default :class:`AdaptConfig` with the run seed) the adapt stage. See the module docstring."""
     selection = selection or Selection()
+    adapt = adapt or AdaptConfig(seed=sac.seed)
+    adapt.check()
     selection.check(es if stages == STAGES and source is None else None)
     _check_folder(run_dir, stages, source, resume)
     git_commit()  # the code this process runs, before the checkout can move on
     if stages != STAGES or source is not None:
-        return _run_one(sac, es, Path(run_dir), stages=stages, source=source, resume=resume, progress=progress,
-                        log=log, command=None)
+        return _run_one(sac, es, Path(run_dir), adapt, stages=stages, source=source, resume=resume,
+                        progress=progress, log=log, command=None)
     if selection.candidates == 1:
-        return _run_one(sac, es, Path(run_dir), resume=resume, progress=progress, log=log,
-                        command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es))
-    return _run_candidates(sac, es, Path(run_dir), selection, resume=resume, progress=progress, log=log)
+        return _run_one(sac, es, Path(run_dir), adapt, resume=resume, progress=progress, log=log,
+                        command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapt))
+    return _run_candidates(sac, es, Path(run_dir), selection, adapt, resume=resume, progress=progress, log=log)
 
 
 def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, resume: bool) -> None:
@@ -205,21 +227,26 @@ def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, re
     unknown = [s for s in stages if s not in STAGES]
     if unknown or not stages:
         raise ValueError(f"unknown stage(s) {unknown or stages!r}: allowed are {', '.join(STAGES)}")
-    if "es" in stages and "sac" not in stages and source is None:
-        raise ValueError("the ES stage alone needs a driver to start from (--from a driver folder)")
+    if list(stages) != [s for s in STAGES if s in stages] or (
+            len(stages) > 1 and STAGES.index(stages[-1]) - STAGES.index(stages[0]) != len(stages) - 1):
+        raise ValueError(f"stages {', '.join(stages)}: give consecutive stages in the order {', '.join(STAGES)}")
+    if stages[0] != "sac" and source is None:
+        raise ValueError(f"the {stages[0]} stage without the ones before it needs a driver to start from "
+                         "(--from a driver folder)")
     if not resume and run_dir.exists() and any(run_dir.iterdir()):
         raise FileExistsError(f"{run_dir} already holds a run; pass --resume to continue it or another --out")
     if resume and not run_dir.exists():
         raise FileNotFoundError(f"--resume: {run_dir} does not exist; start without --resume")
 
 
-def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Selection, *, resume: bool,
-                    progress: bool, log: Any) -> dict[str, Any]:
+def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Selection, adapt: AdaptConfig, *,
+                    resume: bool, progress: bool, log: Any) -> dict[str, Any]:
     """The candidates of one run (module docstring): each to the screen, then the kept one to the end."""
     run_dir.mkdir(parents=True, exist_ok=True)
     state = _read_state(run_dir)
     state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(STAGES),
-                 command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es), selection=asdict(selection))
+                 command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapt),
+                 selection=asdict(selection))
     write_atomic(run_dir / STATE, json.dumps(state, indent=2))
     seeds = selection.seeds(sac.seed)
     earlier = state.get("candidates") or {}
@@ -228,9 +255,9 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         folder = run_dir / candidate_name(seed)
         log(f"candidate {folder.name} ({seeds.index(seed) + 1} of {len(seeds)}): to the screen at "
             f"{selection.screen_iterations} ES iterations")
-        _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, resume=folder.exists() and any(
-            folder.iterdir()), progress=progress, log=log, command=_candidate_command(sac, es, seed),
-            stop_es_at=selection.screen_iterations)
+        _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, replace(adapt, seed=seed),
+                 resume=folder.exists() and any(folder.iterdir()), progress=progress, log=log,
+                 command=_candidate_command(sac, es, adapt, seed), stop_es_at=selection.screen_iterations)
         screened[folder.name] = _with_earlier_counts(screen(folder, selection), earlier.get(folder.name))
     kept = min(screened, key=lambda name: _screen_key(screened[name]))
     state["candidates"], state["kept"] = screened, kept
@@ -238,15 +265,15 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
     log("screen: " + ", ".join(f"{name} {_time_text(s['time'])}" for name, s in screened.items())
         + f" -> {kept} goes on")
     seed = screened[kept]["seed"]
-    inner = _run_one(replace(sac, seed=seed), replace(es, seed=seed), run_dir / kept, resume=True,
-                     progress=progress, log=log, command=_candidate_command(sac, es, seed))
+    inner = _run_one(replace(sac, seed=seed), replace(es, seed=seed), run_dir / kept, replace(adapt, seed=seed),
+                     resume=True, progress=progress, log=log, command=_candidate_command(sac, es, adapt, seed))
     others = [s for name, s in screened.items() if name != kept]
     state["stages"] = {
         "screen": {"candidates": [s["seed"] for s in others],
                    **{key: round(sum(s[key] for s in others), 1) for key in ("cpu_seconds", "wall_seconds")},
                    **{key: (None if any(s[key] is None for s in others) else sum(s[key] for s in others))
                       for key in ("env_steps", "episodes")}},
-        "sac": inner["stages"]["sac"], "es": inner["stages"]["es"]}
+        **{name: inner["stages"][name] for name in STAGES}}
     _write_driver(run_dir, state, replace(sac, seed=seed), run_dir / kept)
     return state
 
@@ -266,9 +293,9 @@ def candidate_name(seed: int) -> str:
     return f"seed{seed}"
 
 
-def _candidate_command(sac: TrainConfig, es: ESConfig, seed: int) -> str:
+def _candidate_command(sac: TrainConfig, es: ESConfig, adapt: AdaptConfig, seed: int) -> str:
     return command_line(sac.tyre, sac.layout, seed, Selection(candidates=1), replace(sac, seed=seed),
-                        replace(es, seed=seed))
+                        replace(es, seed=seed), replace(adapt, seed=seed))
 
 
 def _time_text(value: float | None) -> str:
@@ -330,9 +357,10 @@ def screen(folder: Path, selection: Selection) -> dict[str, Any]:
             "episodes": sac_stage["episodes"] + es_stage["episodes"] if exact else None}
 
 
-def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = STAGES,
-             source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print,
-             command: str | None, stop_es_at: int | None = None) -> dict[str, Any]:
+def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, adapt: AdaptConfig, *,
+             stages: tuple[str, ...] = STAGES, source: str | None = None, resume: bool = False,
+             progress: bool = True, log: Any = print, command: str | None,
+             stop_es_at: int | None = None) -> dict[str, Any]:
     """One run of the stages in ``run_dir`` (the whole pipeline with one candidate, a candidate of several, or a
     stage run); ``stop_es_at`` pauses its ES stage there (no driver is written then)."""
     from .training import format_result, train
@@ -356,6 +384,7 @@ def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str
             if state["stages"].pop("es", None) is not None or (run_dir / "es").exists():
                 shutil.rmtree(run_dir / "es", ignore_errors=True)  # it fine-tuned an earlier SAC actor
                 log("stage sac: the SAC stage goes on, so the ES stage that started from its earlier actor is redone")
+            _drop_adapt(run_dir, state)
             target = sac.timesteps
             while done and again and target < min(done.get("env_steps", 0), sac.timestep_cap):
                 target = min(target + sac.extend_steps, sac.timestep_cap)  # a killed extension goes on
@@ -392,6 +421,7 @@ def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str
             log(f"stage es: {'resuming' if again else 'fine-tuning'} {source} for {es.iterations} ES iterations "
                 + (f"(to {target} now) " if target < es.iterations else "") + f"-> {folder}")
             bar = _EsBar(es.iterations) if progress else None
+            _drop_adapt(run_dir, state)  # it would start from another ES stage's weights
             best = finetune(sac.tyre, sac.layout, folder, source=source, config=es, resume=again,
                             log=bar.write if bar else log, progress=bar, stop_at=stop_es_at)
             if bar:
@@ -401,9 +431,58 @@ def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str
                                      "wall_seconds": round(stats.get("wall_seconds") or time.time() - started, 1)}
             write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
             log(f"stage es: kept {format_result(best)} (iteration {best.get('iteration')})")
-        if state["stages"]["es"]["iterations"] >= es.iterations:
+        if state["stages"]["es"]["iterations"] < es.iterations:
+            return state  # paused at the screen
+        source = str(folder / LAST)
+        if "adapt" not in stages:
             _write_driver(run_dir, state, sac, run_dir)
+
+    if "adapt" in stages:
+        _adapt_stage(run_dir, state, adapt, source, resume, log, command)
+        _write_driver(run_dir, state, sac, run_dir)
     return state
+
+
+ADAPT = "adapt"  # the adapt stage's folder (agents.adaptive's run folder)
+
+
+def _drop_adapt(run_dir: Path, state: dict[str, Any]) -> None:
+    """Forget an adapt stage that started from weights about to change (an ES stage redone or going on)."""
+    if state["stages"].pop("adapt", None) is not None or (run_dir / ADAPT).exists():
+        shutil.rmtree(run_dir / ADAPT, ignore_errors=True)
+
+
+def _adapt_stage(run_dir: Path, state: dict[str, Any], adapt: AdaptConfig, source: str, resume: bool, log: Any,
+                 command: str | None) -> None:
+    """The adapt stage (:func:`agents.adaptive.adapt`) from the driver folder ``source`` into ``run_dir/adapt``,
+    resumed where it was killed; recorded in ``state`` as one stage with its three parts."""
+    from .adaptive import adapt as run_adapt
+    from .training import format_result
+
+    folder = run_dir / ADAPT
+    done = state["stages"].get("adapt")
+    if done:
+        log(f"stage adapt: already done ({format_result(done['best'])})")
+        return
+    again = resume and (folder / "adaptive.json").exists()
+    if folder.exists() and not again:
+        shutil.rmtree(folder)  # killed before it saved its settings: nothing to keep
+    log(f"stage adapt: {'resuming' if again else 'adapting'} {source} ({adapt.privileged_iterations} privileged, "
+        f"{adapt.rounds} estimator rounds, {adapt.student_iterations} student iterations) -> {folder}")
+    best = run_adapt(source, folder, adapt, resume=again, log=log, command=command)
+    meta = json.loads((folder / DRIVER / "meta.json").read_text())
+    parts = meta["stages"]
+    walls = [v.get("wall_seconds") for v in parts.values()]
+    state["stages"]["adapt"] = {
+        "cpu_seconds": round(sum(v["cpu_seconds"] for v in parts.values()), 1),
+        "wall_seconds": None if None in walls else round(sum(walls), 1),
+        "env_steps": sum(int(v["env_steps"]) for v in parts.values()),
+        "episodes": sum(int(v["episodes"]) for v in parts.values()),
+        "iterations": adapt.privileged_iterations + adapt.student_iterations,
+        "parts": parts, "best": best, "source": str(repo_relative(Path(source))), "config": asdict(adapt)}
+    write_atomic(run_dir / STATE, json.dumps(state, indent=2, default=float))
+    log(f"stage adapt: kept {format_result(best)}, validation {best['validation_finished']}/"
+        f"{best['validation_cases']}")
 
 
 def driver_failed(meta: dict[str, Any]) -> str | None:
@@ -433,29 +512,36 @@ def _es_stats(folder: Path) -> dict[str, Any]:
 
 
 def _write_driver(run_dir: Path, state: dict[str, Any], sac: TrainConfig, made_in: Path) -> None:
-    """``driver/``: the kept ES actor of the stages in ``made_in`` with ``meta.json`` (what ``agents.export``
-    ships)."""
-    es_best = made_in / "es" / "best"
-    target = run_dir / DRIVER
-    target.mkdir(parents=True, exist_ok=True)
-    for name in ("policy.pt", "config.json", "result.json"):
-        shutil.copyfile(es_best / name, target / name)
+    """``driver/``: the final driver of the stages in ``made_in`` (the adapt stage's student, else the kept ES actor)
+    with ``meta.json`` (what ``agents.export`` ships)."""
+    from .adaptive import DRIVER_FILE
+
     stages = state["stages"]
+    adapted = "adapt" in stages
+    made = made_in / ADAPT / DRIVER if adapted else made_in / "es" / "best"
+    target = run_dir / DRIVER
+    if target.exists():
+        shutil.rmtree(target)  # the driver of another kind or an earlier run of the stages
+    target.mkdir(parents=True)
+    for name in (DRIVER_FILE if adapted else "policy.pt", "config.json", "result.json"):
+        shutil.copyfile(made / name, target / name)
     meta = {
         "command": state.get("command"),
         "from_scratch": "sac" in stages and state.get("command") is not None,
         "variant": "sac-es",
+        "driver": "adaptive" if adapted else "actor",
         "uses_ocp_data": False,
         "seed": state.get("seed", sac.seed),
         **({"selection": state["selection"], "candidates": state["candidates"], "kept": state["kept"],
             "kept_seed": sac.seed} if state.get("kept") else {}),
         "cpu_seconds": round(sum(s.get("cpu_seconds", 0.0) for s in stages.values()), 1),
-        "wall_seconds": round(sum(s.get("wall_seconds", 0.0) for s in stages.values()), 1),
+        "wall_seconds": round(sum(s.get("wall_seconds") or 0.0 for s in stages.values()), 1),
         "stages": {name: {k: stage.get(k) for k in ("env_steps", "episodes", "cpu_seconds", "wall_seconds",
-                                                     "iterations")}
+                                                     "iterations", "parts") if k in stage or k != "parts"}
                    for name, stage in stages.items()},
-        "settings": {"sac": (stages.get("sac") or {}).get("config"), "es": stages["es"].get("config")},
-        "result": stages["es"]["best"],
+        "settings": {"sac": (stages.get("sac") or {}).get("config"), "es": (stages.get("es") or {}).get("config"),
+                     **({"adapt": stages["adapt"]["config"]} if adapted else {})},
+        "result": stages["adapt" if adapted else "es"]["best"],
         "sac_result": (stages.get("sac") or {}).get("best"),
         "git_commit": git_commit(),
         "threads": thread_settings(sac.threads),

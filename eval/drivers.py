@@ -173,8 +173,11 @@ def run_drivers() -> tuple[str, ...]:
 
 def run_driver_folder(run: Path) -> Path | None:
     """The driver folder of a run folder (:func:`run_drivers`, the first that holds a driver), or None."""
+    from agents import WEIGHT_FILES
+
     return next((run / name for name in run_drivers()
-                 if (run / name / "policy.pt").is_file() and (run / name / "config.json").is_file()), None)
+                 if any((run / name / w).is_file() for w in WEIGHT_FILES) and (run / name / "config.json").is_file()),
+                None)
 
 
 def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
@@ -182,13 +185,13 @@ def run_source(name: str, runs_dir: Path = RUNS) -> DriverSource:
     folder = run_driver_folder(Path(runs_dir) / name)
     if folder is None:
         raise DriverSpecError(f"run:{name}: no driver in {Path(runs_dir) / name}/ (expected "
-                              f"{' or '.join(f'{n}/' for n in run_drivers())} with policy.pt and config.json)")
+                              f"{' or '.join(f'{n}/' for n in run_drivers())} with a weights file and config.json)")
     cell = run_cell(folder)
 
     def make(tyre: int, layout: str) -> Driver:
-        from agents import SACDriver
+        from agents import load_folder
 
-        return SACDriver(folder)
+        return load_folder(folder)
 
     return DriverSource(f"run:{name}", make, cells=(cell,), kind="run")
 

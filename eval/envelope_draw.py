@@ -71,7 +71,9 @@ def _solve(f: Any) -> float:
 
 def weights_digest(folder: Path) -> str:
     """sha256 of a driver folder's weights (``policy.pt``): which driver a row was measured on."""
-    return hashlib.sha256((Path(folder) / "policy.pt").read_bytes()).hexdigest()
+    from agents import weights_file
+
+    return hashlib.sha256(weights_file(folder).read_bytes()).hexdigest()
 
 
 def draw_row(tyre: int, layout: str, driver: Any, cases: int, name: str, folder: Path | None = None) -> dict[str, Any]:
@@ -172,7 +174,7 @@ def main(argv: list[str] | None = None) -> None:
             folder, name = args.folder, str(args.folder)
         else:
             folder, name = agents.model_folder(tyre, layout, args.variant), args.variant
-        row = draw_row(tyre, layout, agents.SACDriver(folder), args.cases, name, folder)
+        row = draw_row(tyre, layout, agents.load_folder(folder), args.cases, name, folder)
         kept[tyre, layout, name] = row
         print(f"tyre {tyre} {layout}: {name} finished {row['finished']}/{row['cases']}", flush=True)
     rows = sorted(kept.values(), key=lambda r: (CELLS.index((r["tyre"], r["layout"])), r["driver"]))

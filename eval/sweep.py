@@ -81,7 +81,7 @@ def run_one(tyre: int, layout: str, seed: int, runs: str, train_args: Sequence[s
 
 def row_of(run_dir: Path) -> dict[str, Any]:
     """The seed-table row of a finished run folder (robustness set evaluated once, then cached)."""
-    from agents import SACDriver
+    from agents import load_folder
     from uturn_env.robustness import robustness_set
 
     state = json.loads((run_dir / STATE).read_text())
@@ -93,7 +93,7 @@ def row_of(run_dir: Path) -> dict[str, Any]:
     if robust.get("weights") != weights:
         from eval.leaderboard import robustness_runs
 
-        driver = SACDriver(run_dir / DRIVER)
+        driver = load_folder(run_dir / DRIVER)
         episodes = robustness_runs(driver, int(state["tyre"]), str(state["layout"]), robustness_set())
         robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes), "weights": weights}
         write_atomic(cached, json.dumps(robust))
