@@ -58,7 +58,8 @@ class SACDriver:
 
 #: Shipped driver families, all but the last pure RL (no optimal-control data in training):
 #: "sac-es" (the default): the SAC actors fine-tuned by evolution strategies on the manoeuvre time
-#: (agents.finetune; made since the adapt stage: its adaptive ES, agents.adaptive), in agents/models/sac-es/; "sac": the SAC actors as ``train.py`` left them, in agents/models/;
+#: (agents.finetune; made since the adapt stage: its adaptive ES, agents.adaptive), in agents/models/sac-es/;
+#: "sac": the SAC actors as ``train.py`` left them, in agents/models/;
 #: "sac-demo": the OCP-assisted variant, started from demonstrations of the optimum (agents.demos), in
 #: agents/models/sac-demo/.
 VARIANTS = ("sac-es", "sac", "sac-demo")

@@ -350,7 +350,8 @@ def drive_case(driver: AdaptiveDriver, case: Case, config: TrainConfig) -> bool:
 def kept(result: dict[str, Any]) -> float:
     """Higher is better: every validation case finished, then the nominal time (-inf otherwise, and where the cases
     were not driven)."""
-    if result["validation_finished"] is None or result["validation_finished"] < result["validation_cases"] or not math.isfinite(result["time"]):
+    finished = result["validation_finished"]
+    if finished is None or finished < result["validation_cases"] or not math.isfinite(result["time"]):
         return -math.inf
     return -result["time"]
 
@@ -420,7 +421,7 @@ def es_stage(name: str, out: Path, runner: Runner, vector: ActorVector, theta: n
     return best
 
 
-def _stage_record(checkpoint: Path) -> dict[str, float]:
+def _stage_record(checkpoint: Path) -> dict[str, float | None]:
     """CPU and wall seconds (carried over resumes, to the last checkpoint; the evaluations included), env steps and
     episodes of an ES stage."""
     if not checkpoint.exists():  # a stage of 0 iterations
@@ -594,7 +595,7 @@ def adapt(source: str | Path, out: str | Path, config: AdaptConfig | None = None
     estimator = estimator_stage(out, sac.config, adapt_config, vector, theta, resume, log)
     runner.env_steps = runner.episodes = 0
     theta = es_stage("student", out, runner, vector, theta, adapt_config.student_iterations, estimator, resume, log)
-    stages = {name: _stage_record(out / f"{name}.npz") for name in ("privileged", "student")}
+    stages: dict[str, dict[str, Any]] = {name: _stage_record(out / f"{name}.npz") for name in ("privileged", "student")}
     stages["estimator"] = estimator_record(out, adapt_config)
     driver = AdaptiveDriver(actor_layers_of(vector, theta), estimator, adapt_config.history)
     c1, w1 = cpu_time(), time.perf_counter()
@@ -603,7 +604,7 @@ def adapt(source: str | Path, out: str | Path, config: AdaptConfig | None = None
                             "env_steps": 0, "episodes": 0}  # the final driver on every validation case
     meta = {"command": command, "source": str(repo_relative(Path(source))), "variant": "adaptive",
             "settings": asdict(adapt_config), "stages": stages,
-            "cpu_seconds": sum(v["cpu_seconds"] for v in stages.values()),
+            "cpu_seconds": sum(float(v["cpu_seconds"]) for v in stages.values()),
             "cpu_seconds_this_process": cpu_time() - c0, "wall_seconds_this_process": time.perf_counter() - w0,
             "result": result}
     driver.save(out / "driver", sac.config, meta)

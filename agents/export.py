@@ -1,8 +1,9 @@
 """Ship a finished pipeline run as the pre-trained drivers of its cell: ``python -m agents.export runs/tyre4_awd``.
 
-Copies what inference needs (the weights: policy.pt or adaptive.npz; config.json, result.json) and the provenance (meta.json with the command,
-CPU and wall seconds per stage, env steps, episodes, git commit, thread settings, package versions; the learning
-curves: ``es.csv`` and, from the adapt stage, ``privileged.jsonl``, ``student.jsonl``) of
+Copies what inference needs (the weights: policy.pt or adaptive.npz; config.json, result.json) and the provenance
+(meta.json with the command, CPU and wall seconds per stage, env steps, episodes, git commit, thread settings,
+package versions; the learning curves: ``es.csv`` and, from the adapt stage, ``privileged.jsonl``,
+``student.jsonl``) of
 
 * the final driver (``<run>/driver``: the adapt stage's student, or in a run made before the adapt stage the ES
   stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the

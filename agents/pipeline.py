@@ -438,6 +438,7 @@ def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, adapt: AdaptConfig, 
             _write_driver(run_dir, state, sac, run_dir)
 
     if "adapt" in stages:
+        assert source is not None  # _check_folder: a stage run without the ones before it has --from
         _adapt_stage(run_dir, state, adapt, source, resume, log, command)
         _write_driver(run_dir, state, sac, run_dir)
     return state

@@ -1,10 +1,13 @@
 """What the pipeline runs did, against CPU time: ``python -m eval.training_report [--runs runs] [--out results]``.
 
 For every finished or running pipeline run under ``runs/`` (``pipeline.json``, :mod:`agents.pipeline`): the SAC
-stage's evaluations (``sac/eval.csv``) and the ES stage's (``es/es.csv``) on one CPU-time axis (the ES stage's
-CPU seconds start where the SAC stage's end). At every evaluation the *kept* driver is the best so far under the
-shipping rule (finish every evaluation run first, then the nominal time; :func:`agents.training.score`), so the
-curve is what the run would ship if stopped there.
+stage's evaluations (``sac/eval.csv``), the ES stage's (``es/es.csv``) and the adapt stage's (``adapt/
+privileged.jsonl``, the estimator rounds, ``adapt/student.jsonl``) on one CPU-time axis (each stage's CPU seconds
+start where the one before ends). At every evaluation the *kept* driver is what the run would ship if stopped
+there: in the SAC and ES stages the best so far under the shipping rule (finish every evaluation run first, then
+the nominal time; :func:`agents.training.score`); the privileged actor is told the car, so it is no driver and
+keeps nothing; from the student stage on, the student stage's kept actor (:func:`agents.adaptive.kept`: every
+validation case finished, then the nominal time), which is what the pipeline ships.
 
 Writes ``<out>/training.md``: per run the CPU minutes of each stage, the kept gap after the SAC stage and at 10, 20,
 30, 45 and 60 CPU-minutes, the final gap and its evaluation finish rate; and ``<out>/training_curves.png`` (kept
@@ -20,7 +23,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from agents.pipeline import STATE, es_budget, kept_folder
+from agents.pipeline import ADAPT, STATE, es_budget, kept_folder
 from eval.envelope_draw import weights_digest
 from uturn_env.files import write_atomic
 
@@ -50,20 +53,52 @@ def curve(run: Path) -> list[dict[str, float]]:
             points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(r["time"]),
                            "gap": _float(r["gap_percent"]), "finish": _float(r["finish_rate"])})
     es_file = run / "es" / "es.csv"
+    es_cpu = sac_cpu
     if es_file.exists():
         for r in csv.DictReader(es_file.open()):
             cpu = _float(r.get("cpu_s"))
-            points.append({"cpu": sac_cpu + (0.0 if math.isnan(cpu) else cpu), "stage": "es",
+            es_cpu = sac_cpu + (0.0 if math.isnan(cpu) else cpu)
+            points.append({"cpu": es_cpu, "stage": "es",
                            "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
                            "finish": _float(r["finish_rate"])})
+    points += _adapt_points(run / ADAPT, es_cpu)
     best, kept = -math.inf, (math.nan, math.nan)
     for p in points:
-        value = (p["finish"] if math.isfinite(p["finish"]) else 0.0) * 100.0 - (
-            p["time"] if math.isfinite(p["time"]) else 100.0)
-        if value > best:
-            best, kept = value, (p["gap"], p["finish"])
+        if p["stage"] == "student":
+            if p["kept"]:  # the student stage's own rule; its first evaluation replaces the ES stage's kept actor
+                kept = (p["gap"], 1.0 if p["validated"] else 0.0)
+        elif p["stage"] != "privileged":
+            value = (p["finish"] if math.isfinite(p["finish"]) else 0.0) * 100.0 - (
+                p["time"] if math.isfinite(p["time"]) else 100.0)
+            if value > best:
+                best, kept = value, (p["gap"], p["finish"])
         p["kept_gap"], p["kept_finish"] = kept
         p["cpu_min"] = p["cpu"] / 60.0
+    return points
+
+
+def _adapt_points(folder: Path, start_cpu: float) -> list[dict[str, Any]]:
+    """The adapt stage's evaluations (privileged, then student after the estimator rounds' CPU time)."""
+    import numpy as np
+
+    points: list[dict[str, Any]] = []
+    cpu = start_cpu
+    for stage in ("privileged", "student"):
+        path = folder / f"{stage}.jsonl"
+        if not path.exists():
+            break
+        begin = cpu
+        for line in path.read_text().splitlines():
+            r = json.loads(line)
+            cpu = begin + float(r.get("cpu_s") or 0.0)
+            finished, cases = r.get("validation_finished"), r["validation_cases"]
+            points.append({"cpu": cpu, "stage": stage, "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
+                           "finish": math.nan if finished is None else finished / cases, "kept": bool(r["kept"]),
+                           "validated": finished == cases})
+        if stage == "privileged":
+            for round_file in sorted(folder.glob("estimator*.npz")):
+                with np.load(round_file) as data:
+                    cpu += float(data["cpu"])
     return points
 
 
@@ -156,14 +191,16 @@ def report(runs_dir: Path, out: Path) -> str:
     (:class:`agents.pipeline.Selection`, ``<run>/seed<k>/``), each on its own; the figure draws the runs."""
     runs = sorted(p.parent for p in Path(runs_dir).glob(f"*/{STATE}"))
     candidates = sorted(p.parent for p in Path(runs_dir).glob(f"*/seed*/{STATE}"))
-    head = ["| run | command | screen [CPU-min] | SAC [CPU-min] | ES [CPU-min] | after SAC | "
+    head = ["| run | command | screen [CPU-min] | SAC [CPU-min] | ES [CPU-min] | adapt [CPU-min] | after SAC | "
             + " | ".join(f"{m} min" for m in MARKS) + " | final | final finish |",
-            "|---|---|---:|---:|---:|---:|" + "---:|" * len(MARKS) + "---:|---:|"]
+            "|---|---|---:|---:|---:|---:|---:|" + "---:|" * len(MARKS) + "---:|---:|"]
     curves: dict[str, list[dict[str, Any]]] = {}
     lines = ["# Training runs against CPU time", "",
-             "Generated by `python -m eval.training_report` from each pipeline run's `sac/eval.csv` and `es/es.csv`. "
-             "Gap of the kept driver (best so far: every evaluation run finished first, then the nominal time) to "
-             "the cell's optimum, in %; in brackets the finish rate of its evaluation runs where below 100 %. "
+             "Generated by `python -m eval.training_report` from each pipeline run's `sac/eval.csv`, `es/es.csv` and "
+             "`adapt/*.jsonl`. Gap of the kept driver (what the run would ship if stopped there: best so far, every "
+             "evaluation run finished first, then the nominal time; in the adapt stage the student's kept actor, "
+             "the privileged actor is told the car and keeps nothing) to the cell's optimum, in %; in brackets the "
+             "finish rate of its evaluation runs where below 100 %. "
              "CPU minutes of the run's own process (one thread) and its compiler calls. Screen: the CPU minutes of "
              "a run's other candidates up to the screen (`agents.pipeline.Selection`); its SAC and ES columns are "
              "the kept candidate's, whose curve starts after them.", "", *head,
@@ -196,7 +233,8 @@ def _rows(runs: list[Path], runs_dir: Path, curves: dict[str, list[dict[str, Any
         done = "driver" in state
         lines.append(f"| {name} | {state.get('command') or 'stages ' + ','.join(state.get('stages_requested', []))}"
                      f" | {_minutes(stages.get('screen'))} | {_minutes(stages.get('sac'))} | "
-                     f"{_minutes(stages.get('es'))}{'' if done else ' (unfinished)'} | "
+                     f"{_minutes(stages.get('es'))} | {_minutes(stages.get('adapt'))}"
+                     f"{'' if done else ' (unfinished)'} | "
                      f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
                      + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
     return lines
@@ -218,7 +256,7 @@ def _plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
     ax.axhline(2.0, color="k", ls=":", lw=0.8)
     ax.axvline(60.0, color="k", ls=":", lw=0.8)
     ax.set_yscale("log")
-    ax.set_xlabel("CPU minutes (SAC, then ES)")
+    ax.set_xlabel("CPU minutes (SAC, ES, adapt)")
     ax.set_ylabel("kept driver's gap to the optimum [%]")
     ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)

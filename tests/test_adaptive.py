@@ -18,6 +18,7 @@ from agents.adaptive import (
     es_stage,
     extended_actor,
     fit,
+    kept,
     mlp,
     model_features,
     population_costs,
@@ -166,3 +167,19 @@ def test_paused_and_resumed_stage_is_one_run(source, tmp_path):
 def test_bad_settings_are_named(field, value, words):
     with pytest.raises(ValueError, match=words):
         replace(AdaptConfig(), **{field: value}).check()
+
+
+def test_validation_is_skipped_only_for_evaluations_not_faster_than_the_kept_one(source):
+    # an evaluation not faster than the kept actor cannot become it (kept() ranks finishing every case first, then
+    # the nominal time), so its validation cases need not be driven; a faster one's must be, exactly as without beat
+    driver, vector, theta = source
+    runner = Runner(driver.config, AdaptConfig(validation=2, model_pool=2))
+    adaptive = AdaptiveDriver(actor_layers_of(vector, theta), None, 20)
+    full = runner.evaluate(adaptive)
+    assert full["validation_finished"] is not None and full["termination"] == "finished"
+    faster = runner.evaluate(adaptive, beat=full["time"] + 1e-9)
+    assert faster == full
+    for beat in (full["time"], full["time"] - 0.01):
+        slower = runner.evaluate(adaptive, beat=beat)
+        assert slower["validation_finished"] is None and slower["time"] == full["time"]
+        assert kept(slower) == -np.inf

@@ -1,4 +1,4 @@
-"""train.py as the whole pipeline (SAC, then robust ES): a tiny run, resume at every stage, provenance, shipping."""
+"""train.py as the whole pipeline (SAC, plain ES, adapt): a tiny run, resume at every stage, provenance, shipping."""
 
 import json
 import math
@@ -21,6 +21,11 @@ TINY_SAC = ["--timesteps", "400", "--learning-starts", "100", "--eval-freq", "20
             "--eval-starts", "1", "--max-timesteps", "400"]  # no extension: a tiny actor never finishes
 TINY_ES = ["--es-iterations", "2", "--es-eval-every", "1", "--es-eval-starts", "2", "--es-model-pool", "2",
            "--es-population", "4", "--es-starts", "3"]
+TINY_ADAPT = ["--adapt-privileged-iterations", "2", "--adapt-student-iterations", "2", "--adapt-eval-every", "1",
+              "--adapt-validation", "2", "--adapt-collect-models", "2", "--adapt-collect-starts", "2",
+              "--adapt-rounds", "1", "--adapt-epochs", "1", "--adapt-population", "4", "--adapt-starts", "3",
+              "--adapt-model-pool", "2", "--adapt-hidden", "8"]
+TINY_ES += TINY_ADAPT  # every whole-pipeline run of these tests ends with a tiny adapt stage
 ONE = ["--candidates", "1"]  # one candidate: the tests of the stages themselves
 TINY_SCREEN = ["--screen-iterations", "1", "--screen-window", "1"]  # two candidates, screened after 1 ES iteration
 
@@ -49,28 +54,47 @@ def tiny_run(tmp_path_factory):
 
 def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     out, done = tiny_run
-    assert "stage sac:" in done.stdout and "stage es:" in done.stdout
+    assert "stage sac:" in done.stdout and "stage es:" in done.stdout and "stage adapt:" in done.stdout
     assert "nan" not in done.stdout.lower()  # an evaluation that does not finish prints DNF (reason)
     meta = json.loads((out / "driver" / "meta.json").read_text())
     # the command records every flag that made the run: parsed back it gives the run's settings
     assert meta["command"].startswith("python train.py --tyre 2 --layout fwd --candidates 1 --timesteps 400")
     assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", *TINY_SAC, *TINY_ES, *ONE])
     assert meta["from_scratch"] is True and meta["uses_ocp_data"] is False and meta["variant"] == "sac-es"
+    assert meta["driver"] == "adaptive" and set(meta["stages"]) == {"sac", "es", "adapt"}
     stages = meta["stages"]
     assert stages["sac"]["env_steps"] == 400
     assert stages["es"]["iterations"] == 2 and stages["es"]["episodes"] == 2 * 4 * 3  # iterations x pop x starts
     assert stages["es"]["env_steps"] >= stages["es"]["episodes"]  # every episode is at least one step
-    assert meta["cpu_seconds"] == pytest.approx(stages["sac"]["cpu_seconds"] + stages["es"]["cpu_seconds"], abs=0.2)
-    assert 0 < stages["sac"]["cpu_seconds"] and 0 < stages["es"]["cpu_seconds"]
+    adapt = stages["adapt"]
+    assert set(adapt["parts"]) == {"privileged", "estimator", "student", "evaluation"}
+    # iterations x pop x starts, and the hard-case mining's runs
+    assert adapt["iterations"] == 4 and adapt["parts"]["privileged"]["episodes"] > 2 * 4 * 3
+    assert adapt["parts"]["estimator"]["episodes"] == (2 + 1) * 2  # (models + nominal runs) x starts, one round
+    assert adapt["episodes"] == sum(part["episodes"] for part in adapt["parts"].values())
+    assert adapt["cpu_seconds"] == pytest.approx(sum(part["cpu_seconds"] for part in adapt["parts"].values()),
+                                                 abs=0.1)
+    assert meta["cpu_seconds"] == pytest.approx(sum(stages[s]["cpu_seconds"] for s in ("sac", "es", "adapt")), abs=0.2)
+    assert 0 < stages["sac"]["cpu_seconds"] and 0 < stages["es"]["cpu_seconds"] and 0 < adapt["cpu_seconds"]
     assert meta["wall_seconds"] >= 0.5 * meta["cpu_seconds"]
     assert meta["threads"]["torch_threads"] == 1 and meta["git_commit"]
     assert meta["packages"]["numpy"] == np.__version__ and meta["packages"]["torch"] == torch.__version__
     assert meta["packages"]["stable-baselines3"] == stable_baselines3.__version__
     assert meta["settings"]["es"]["iterations"] == 2 and meta["settings"]["es"]["population"] == 4
     assert meta["settings"]["sac"]["timesteps"] == 400 and meta["settings"]["sac"]["tyre"] == 2
-    driver = agents.SACDriver(out / "driver")
+    assert meta["settings"]["adapt"]["privileged_iterations"] == 2 and meta["settings"]["adapt"]["seed"] == 0
+    driver = agents.load_folder(out / "driver")
+    assert type(driver).__name__ == "AdaptiveDriver"
     episode = rollout(UTurnEnv(2, "fwd"), driver, seed=0)
-    assert episode.termination == driver.meta["termination"]  # result.json is the driver's own nominal run
+    assert episode.termination == meta["result"]["termination"]  # the driver's own nominal run
+    # the adapt stage starts from the ES stage's last mean weights (es/last), not from its kept actor
+    state = json.loads((out / "pipeline.json").read_text())
+    assert state["stages"]["adapt"]["source"].endswith("es/last")
+    from agents.finetune import ActorVector
+
+    last = torch.load(out / "es" / "last" / "policy.pt", weights_only=True)
+    with np.load(out / "es" / "es_state.npz") as es_state:
+        assert np.array_equal(ActorVector(last).flatten(last), es_state["theta"].astype(np.float32))
 
 
 def test_the_command_is_deterministic(tiny_run, tmp_path):
@@ -82,10 +106,12 @@ def test_the_command_is_deterministic(tiny_run, tmp_path):
     again = tmp_path / "again"
     done = train("--tyre", "2", "--layout", "fwd", "--out", str(again), *TINY_SAC, *TINY_ES, *ONE)
     assert done.returncode == 0, done.stderr[-3000:]
-    for stage in ("sac/best", "driver"):
+    for stage in ("sac/best", "es/last"):
         first = torch.load(out / stage / "policy.pt", weights_only=True)
         second = torch.load(again / stage / "policy.pt", weights_only=True)
         assert first.keys() == second.keys() and all(torch.equal(first[k], second[k]) for k in first), stage
+    with np.load(out / "driver" / "adaptive.npz") as first, np.load(again / "driver" / "adaptive.npz") as second:
+        assert first.files == second.files and all(np.array_equal(first[k], second[k]) for k in first.files)
     # the ES stage's last mean weights (the kept driver of a tiny run may still be its start)
     with np.load(out / "es" / "es_state.npz") as first, np.load(again / "es" / "es_state.npz") as second:
         assert np.array_equal(first["theta"], second["theta"]) and np.array_equal(first["m"], second["m"])
@@ -96,6 +122,7 @@ def test_resume_of_a_finished_run_says_so(tiny_run):
     again = train("--tyre", "2", "--layout", "fwd", "--out", str(out), "--resume", *TINY_SAC, *TINY_ES, *ONE)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "stage sac: already done" in again.stdout and "stage es: already done" in again.stdout
+    assert "stage adapt: already done" in again.stdout
     refused = train("--tyre", "2", "--layout", "fwd", "--out", str(out), *TINY_SAC, *TINY_ES, *ONE)
     assert refused.returncode == 2 and "--resume" in refused.stderr
 
@@ -119,6 +146,7 @@ def test_resume_continues_the_stage_it_reached(tmp_path):
                  *TINY_ES[:1], "3", *TINY_ES[2:], *ONE, *no_decay)
     assert more.returncode == 0, more.stderr[-3000:]
     assert "stage sac: already done" in more.stdout and "resuming" in more.stdout
+    assert "stage adapt: adapting" in more.stdout  # from the ES stage's new last weights, not read back
     rows = (out / "es" / "es.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
     assert json.loads((out / "driver" / "meta.json").read_text())["stages"]["es"]["iterations"] == 3
@@ -187,6 +215,10 @@ def test_export_ships_both_stages_of_a_from_scratch_run(tiny_run, tmp_path):
     (out / "pipeline.json").write_text(json.dumps(state))
     written = export(out, models=tmp_path / "models")
     assert written == [tmp_path / "models" / "sac-es" / "tyre2_fwd", tmp_path / "models" / "tyre2_fwd"]
+    assert (written[0] / "adaptive.npz").read_bytes() == (tiny / "driver" / "adaptive.npz").read_bytes()
+    for curve in ("es.csv", "privileged.jsonl", "student.jsonl"):  # the learning curves of every ES stage
+        assert (written[0] / curve).is_file(), curve
+    assert type(agents.load_folder(written[0])).__name__ == "AdaptiveDriver"
     es_meta = json.loads((written[0] / "meta.json").read_text())
     sac_meta = json.loads((written[1] / "meta.json").read_text())
     assert es_meta["command"] == sac_meta["command"] == json.loads((tiny / "driver" / "meta.json").read_text())[
@@ -214,6 +246,10 @@ def test_bad_arguments_are_clear_errors(tmp_path):
     assert bad.returncode == 2 and "population must be even" in bad.stderr
     bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--stage", "es")
     assert bad.returncode == 2 and "--from" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--stage", "adapt")
+    assert bad.returncode == 2 and "the adapt stage" in bad.stderr and "--from" in bad.stderr
+    bad = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "x"), "--adapt-population", "5")
+    assert bad.returncode == 2 and "population must be even" in bad.stderr
     missing = train("--tyre", "1", "--layout", "awd", "--out", str(tmp_path / "none"), "--resume")
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
@@ -235,7 +271,6 @@ def two_candidates(tmp_path_factory):
 
 
 def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates, tmp_path):
-    import torch
 
     from agents.pipeline import Selection, screen
 
@@ -259,7 +294,7 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
                                       "--screen-window 1 --timesteps 400")
     assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", "--seed", "1", *TINY_SAC, *TINY_ES,
                                            *TINY_SCREEN])
-    assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es"}
+    assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es", "adapt"}
     assert meta["stages"]["es"]["iterations"] == 2
     # the budget holds the other candidate's work up to the screen: its SAC stage and its first ES iteration
     assert meta["stages"]["screen"]["cpu_seconds"] == pytest.approx(scores[other]["cpu_seconds"], abs=0.1)
@@ -274,9 +309,8 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
     assert single.returncode == 0, single.stderr[-3000:]
     with np.load(alone / "es" / "es_state.npz") as first, np.load(out / kept / "es" / "es_state.npz") as second:
         assert all(np.array_equal(first[k], second[k]) for k in ("theta", "m", "v", "t", "iteration"))
-    a = torch.load(alone / "driver" / "policy.pt", weights_only=True)
-    b = torch.load(out / "driver" / "policy.pt", weights_only=True)
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    with np.load(alone / "driver" / "adaptive.npz") as a, np.load(out / "driver" / "adaptive.npz") as b:
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
     again = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), "--resume", *TINY_SAC,
                   *TINY_ES, *TINY_SCREEN)
     assert again.returncode == 0 and "already at the screen" in again.stdout, again.stdout[-3000:]
@@ -367,3 +401,16 @@ def test_the_driver_records_the_commit_its_run_started_on(tmp_path, monkeypatch)
     finally:
         pipeline.git_commit.cache_clear()
     assert json.loads((out / "driver" / "meta.json").read_text())["git_commit"] == "a" * 40
+
+
+def test_the_adapt_stage_alone_starts_from_a_given_driver(tiny_run, tmp_path):
+    out, _ = tiny_run
+    alone = tmp_path / "adapt_only"
+    done = train("--tyre", "2", "--layout", "fwd", "--out", str(alone), "--stage", "adapt", "--from",
+                 str(out / "es" / "last"), *TINY_ADAPT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    meta = json.loads((alone / "driver" / "meta.json").read_text())
+    assert meta["from_scratch"] is False and meta["command"] is None and set(meta["stages"]) == {"adapt"}
+    # from the same weights with the same settings and seed: the whole run's adapt stage, array for array
+    with np.load(alone / "driver" / "adaptive.npz") as a, np.load(out / "driver" / "adaptive.npz") as b:
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)

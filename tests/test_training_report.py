@@ -51,3 +51,32 @@ def test_a_run_of_candidates_is_drawn_from_its_kept_one_after_the_others_screen(
     points = curve(run)
     # 10 min of the other candidate first, then the kept one's SAC (5 min) and ES (2 min more)
     assert [p["cpu_min"] for p in points] == [15.0, 17.0] and [p["kept_gap"] for p in points] == [5.0, 3.0]
+
+
+def test_the_adapt_stage_continues_the_curve_and_its_student_is_what_is_kept(tmp_path):
+    import numpy as np
+
+    from eval.training_report import curve
+
+    run = tmp_path / "tyre4_awd"
+    for folder in ("sac", "es", "adapt"):
+        (run / folder).mkdir(parents=True)
+    (run / "pipeline.json").write_text(json.dumps({"stages": {}}))
+    (run / "sac" / "eval.csv").write_text("time,gap_percent,finish_rate,cpu_s\n9.0,15.0,1.0,300\n")
+    (run / "es" / "es.csv").write_text("time,gap_percent,finish_rate,cpu_s\n8.2,4.0,1.0,60\n8.0,3.0,1.0,120\n")
+    line = '{{"time": {}, "gap_percent": {}, "validation_finished": {}, "validation_cases": 68, "kept": {}{}}}'
+    (run / "adapt" / "privileged.jsonl").write_text("\n".join([
+        line.format(8.0, 3.0, 60, "false", ""), line.format(7.9, 1.0, 68, "true", ', "cpu_s": 60')]) + "\n")
+    np.savez(run / "adapt" / "estimator0.npz", cpu=120.0)
+    (run / "adapt" / "student.jsonl").write_text("\n".join([
+        line.format(7.95, 2.5, 67, "true", ""), line.format(7.9, 2.2, "null", "false", ', "cpu_s": 30'),
+        line.format(7.92, 1.8, 68, "true", ', "cpu_s": 60')]) + "\n")
+    points = curve(run)
+    # SAC 5 min, ES 2 min more, privileged 1 more, the estimator's 2 min, then the student's own CPU seconds
+    assert [p["cpu_min"] for p in points] == [5.0, 6.0, 7.0, 7.0, 8.0, 10.0, 10.5, 11.0]
+    assert [p["stage"] for p in points] == ["sac", "es", "es", "privileged", "privileged", "student", "student",
+                                            "student"]
+    # the privileged actor is told the car: no driver, it keeps nothing; the student's start replaces the ES actor
+    # (here one validation case short), then its next kept evaluation
+    assert [p["kept_gap"] for p in points] == [15.0, 4.0, 3.0, 3.0, 3.0, 2.5, 2.5, 1.8]
+    assert [p["kept_finish"] for p in points][-3:] == [0.0, 0.0, 1.0]
