@@ -236,6 +236,7 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
     n = p * k
     obs, _ = vec.reset(seed=[s for _ in range(p) for s in seeds], options=options)
     noise = np.random.default_rng([noise_seed, 11]) if obs_noise else None
+    track = estimator is not None or record is not None  # the history is read only then
     past = History(n, history)
     cost, finished, active = np.zeros(n), np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
     given = np.broadcast_to(features, (n, N_FEATURES))
@@ -244,12 +245,14 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
         seen = obs.astype(np.float64)
         if noise is not None:
             seen = seen + noise.normal(0.0, obs_noise, seen.shape)
-        window = past.push(seen)
-        if record is not None:
-            record.append((window[active].astype(np.float32), given[active].astype(np.float32)))
+        if track:
+            window = past.push(seen)
+            if record is not None:
+                record.append((window[active].astype(np.float32), given[active].astype(np.float32)))
         f = mlp(estimator, window, False) if estimator is not None else given
         act = thetas_layers(np.concatenate([seen, f], 1).reshape(p, k, -1)).reshape(n, -1)
-        past.acted(act)
+        if track:
+            past.acted(act)
         cars = np.flatnonzero(active)
         obs[cars], code, times, state, truncated = vec.step_cars(act[cars], cars)
         ended = (code != RUNNING) | truncated
