@@ -101,6 +101,18 @@ def load_folder(folder: str | Path) -> Any:
     return AdaptiveDriver.load(folder)
 
 
+def actor_default(tyre: int, layout: str) -> Path:
+    """The shipped default driver folder of a cell where it is an SAC actor (a default made before the pipeline's
+    adapt stage): what the analyses that move an actor's weights start from (eval.tradeoff, eval.adaptation).
+    ValueError naming the cell where the default is an adaptive driver."""
+    folder = model_folder(tyre, layout)
+    if weights_file(folder).name != "policy.pt":
+        raise ValueError(f"the default driver of {tyre}-{layout} ({folder}) is an adaptive driver, made by today's "
+                         "python train.py; this analysis starts from an SAC actor (a default made before the adapt "
+                         "stage)")
+    return folder
+
+
 def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> Any:
     """The shipped driver of a cell: by default the fine-tuned one (``agents/models/sac-es/tyre<T>_<layout>/``),
     with ``variant="sac"`` the SAC actor before fine-tuning (``agents/models/tyre<T>_<layout>/``), with

@@ -70,7 +70,7 @@ def cell_rows(tyre: int, layout: str, runs: Path = RUNS, draw: int = DRAW, log: 
         saved = json.loads(done.read_text())
         if saved.get("settings") == settings:
             return saved
-    source = agents.model_folder(tyre, layout)
+    source = agents.actor_default(tyre, layout)
     adapt(source, out, config, resume=(out / "adaptive.json").exists(), log=lambda *_: None,
           command=f"python -m eval.adaptation --cells {tyre}-{layout}")
     student = AdaptiveDriver.load(out / "driver")
@@ -152,6 +152,13 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("draw", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    import agents
+
+    for t, lay in cells:
+        try:
+            agents.actor_default(t, lay)
+        except ValueError as err:
+            p.error(str(err))
     if args.jobs == 1:
         rows = [cell_rows(t, lay, args.runs, args.draw) for t, lay in cells]
     else:

@@ -59,7 +59,7 @@ def cell_rows(tyre: int, layout: str, runs: Path = RUNS, iterations: int = ITERA
         saved = json.loads(done.read_text())
         if saved.get("settings") == settings:
             return saved
-    source = agents.model_folder(tyre, layout)
+    source = agents.actor_default(tyre, layout)
     config = GradConfig(iterations=iterations)
     finetune_gradient(source, out, config, resume=(out / CHECKPOINT).exists(), log=lambda *_: None,
                       snapshot_every=every)
@@ -139,8 +139,14 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("iterations", "every", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    import agents
     from agents.gradient import GradConfig
 
+    for t, lay in cells:
+        try:
+            agents.actor_default(t, lay)
+        except ValueError as err:
+            p.error(str(err))
     period = GradConfig().eval_every
     if args.iterations % args.every or args.every % period:
         p.error(f"--every must be a multiple of {period} (the evaluation period) and divide --iterations, got "

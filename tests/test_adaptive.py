@@ -35,7 +35,7 @@ CAR = Perturbation("test car", mass_scale=1.07, friction_scale=0.97, inertia_sca
 
 @pytest.fixture(scope="module")
 def source():
-    driver = SACDriver(model_folder(*CELL, "sac-es"))
+    driver = SACDriver(model_folder(*CELL, "sac"))  # an SAC actor (the default may be an adaptive driver)
     vector, theta = extended_actor(driver.policy.actor.state_dict())
     return driver, vector, theta
 

@@ -20,7 +20,7 @@ CELL = (4, "awd")
 def setup():
     from agents import SACDriver
 
-    driver = SACDriver(model_folder(*CELL, "sac-es"))
+    driver = SACDriver(model_folder(*CELL, "sac"))  # an SAC actor (the default may be an adaptive driver)
     vector = ActorVector(driver.policy.actor.state_dict())
     theta = vector.flatten(driver.policy.actor.state_dict())
     vec = UTurnVectorEnv(4, **driver.config.env_kwargs())
@@ -100,7 +100,7 @@ def test_resumed_run_equals_one_run(tmp_path):
     """A gradient run paused at an evaluation and resumed ends with the weights of the run made in one go."""
     from agents.gradient import CHECKPOINT, finetune_gradient
 
-    source = model_folder(*CELL, "sac-es")
+    source = model_folder(*CELL, "sac")
     config = GradConfig(iterations=4, eval_every=2, eval_starts=1, random_starts=1)
     finetune_gradient(source, tmp_path / "one", config, log=lambda *_: None)
     finetune_gradient(source, tmp_path / "two", replace(config, iterations=2), log=lambda *_: None)

@@ -5,25 +5,32 @@ from pathlib import Path
 
 import pytest
 
+from agents import model_folder
 from eval.tradeoff import cell_rows, to_markdown
+from uturn_env.paper import CELLS, cell_name
 
 ROOT = Path(__file__).resolve().parents[1]
+#: A cell whose shipped default is an SAC actor (made before the pipeline's adapt stage): what eval.tradeoff's
+#: gradient starts from
+CELL = next(((t, lay) for t, lay in [(4, "awd"), *CELLS] if (model_folder(t, lay) / "policy.pt").exists()), None)
+NAME = cell_name(*CELL) if CELL else ""
 
 
+@pytest.mark.skipif(CELL is None, reason="every shipped default is an adaptive driver")
 def test_the_path_starts_at_the_shipped_driver_and_is_not_redone(tmp_path):
     """Iteration 0 is the shipped default driver: its nominal time and robustness-set finishes are the leaderboard's
     record of that driver (results/leaderboard.json, written by another command)."""
     board = json.loads((ROOT / "results" / "leaderboard.json").read_text())
-    row = next(r for r in board["rows"] if (r["tyre"], r["layout"], r["driver"]) == (4, "awd", "sac-es"))
-    result = cell_rows(4, "awd", tmp_path, iterations=10, every=10, log=lambda *_: None)
+    row = next(r for r in board["rows"] if (r["tyre"], r["layout"], r["driver"]) == (*CELL, "sac-es"))
+    result = cell_rows(*CELL, tmp_path, iterations=10, every=10, log=lambda *_: None)
     start = result["points"][0]
     assert (start["iteration"], start["kind"]) == (0, "iterate")
     assert start["gap_pct"] == pytest.approx(row["gap_ocp_pct"], abs=1e-9)
     assert start["robust_finished"] / start["robust_runs"] == pytest.approx(row["robust_finish_rate"])
     assert [p["iteration"] for p in result["points"]] == [0, 10, result["points"][-1]["iteration"]]
     assert result["points"][1]["gap_pct"] != start["gap_pct"]  # the gradient moved the driver
-    stamp = (tmp_path / "tyre4_awd" / "tradeoff.json").stat().st_mtime_ns
-    assert cell_rows(4, "awd", tmp_path, iterations=10, every=10, log=lambda *_: None) == result
-    assert (tmp_path / "tyre4_awd" / "tradeoff.json").stat().st_mtime_ns == stamp  # read back, not redone
+    stamp = (tmp_path / NAME / "tradeoff.json").stat().st_mtime_ns
+    assert cell_rows(*CELL, tmp_path, iterations=10, every=10, log=lambda *_: None) == result
+    assert (tmp_path / NAME / "tradeoff.json").stat().st_mtime_ns == stamp  # read back, not redone
     text = to_markdown([result])
-    assert "| 4-awd |" in text and f"{start['robust_finished']}/50" in text
+    assert f"| {CELL[0]}-{CELL[1]} |" in text and f"{start['robust_finished']}/50" in text
