@@ -39,10 +39,11 @@ def shipped(folder: str, patterns: tuple[str, ...]) -> list[str]:
 
 def test_wheel_carries_packages_data_and_drivers(wheel_names):
     expected = (shipped("uturn_env", ("**/*.py", "data/optima/*.npz", "data/env_optima/*.npz", "ocp/references/*.npz"))
-                + shipped("agents", ("**/*.py", "sac.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.json",
-                                     "models/**/*.csv"))
+                + shipped("agents", ("**/*.py", "sac.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.npz",
+                                     "models/**/*.json", "models/**/*.csv", "models/**/*.jsonl"))
                 + shipped("eval", ("*.py", "*.md")))
-    assert len([name for name in expected if name.endswith("policy.pt")]) >= 24  # 12 cells x (sac, sac-es)
+    weights = [name for name in expected if name.endswith(("policy.pt", "adaptive.npz"))]
+    assert len(weights) >= 24  # 12 cells x (sac, sac-es): an SAC actor or an adaptive driver
     missing = [name for name in expected if name not in wheel_names]
     assert not missing, missing
     assert not [name for name in wheel_names if name.startswith(("tests/", "runs/", "results/"))]
