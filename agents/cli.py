@@ -1,4 +1,4 @@
-"""``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, ES, adaptive ES).
+"""``python train.py``: train a driver for one cell of the U-turn benchmark, from scratch (SAC, then robust ES).
 
     python train.py --tyre 4 --layout awd                 # the whole pipeline -> runs/tyre4_awd/driver
     python train.py --tyre 4 --layout awd --candidates 1  # one candidate run instead of screening two
@@ -6,6 +6,7 @@
     python train.py --tyre 4 --layout awd --seed 3        # another seed -> runs/tyre4_awd_seed3
     python train.py --tyre 4 --layout awd --stage sac     # the SAC stage only
     python train.py --tyre 4 --layout awd --stage es --from agents/models/tyre4_awd   # ES on a given driver
+    python train.py --tyre 4 --layout awd --es-iterations 1200 --adapt    # plain ES, then the adapt stage
     python train.py --tyre 4 --layout awd --stage adapt --from runs/x/es/last          # the adapt stage alone
     python -m agents.export runs/tyre4_awd                # ship it into agents/models/
 
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tyre", type=int, default=4, help="road surface: 1 dry, 2 wet, 3 dirt, 4 gravel (default 4)")
     p.add_argument("--layout", default="awd", help="drivetrain: fwd, rwd or awd (default awd)")
     p.add_argument("--stage", default="all", choices=("all", *STAGES), help="which stage(s) to run (default all)")
+    p.add_argument("--adapt", action="store_true",
+                   help="append the adapt stage (agents.adaptive) to the whole pipeline; measured with "
+                        "--es-iterations 1200 (the ES stage's plain phase), see agents/pipeline.py")
     p.add_argument("--from", dest="source", help="with --stage es or adapt: the driver folder to start from")
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
     p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
@@ -118,6 +122,9 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, 
         adapt.check()
         selection = Selection(**{k[5:]: v for k, v in values.items() if k.startswith("pick_") and v is not None})
         whole = args.stage == "all" and args.source is None
+        if args.adapt and not whole:
+            raise ValueError("--adapt appends the adapt stage to the whole pipeline (no --stage, no --from); "
+                             "the adapt stage alone is --stage adapt --from DRIVER")
         selection.check(es if whole else None)
         if not whole and selection.candidates != 1 and args.pick_candidates is not None:
             raise ValueError(f"--candidates {selection.candidates} needs the whole pipeline (no --stage, no --from); "
@@ -128,10 +135,10 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .pipeline import STAGES, driver_failed, run, run_name
+    from .pipeline import DEFAULT_STAGES, STAGES, driver_failed, run, run_name
 
     args, sac, es, selection, adapt = parse(argv)
-    stages = STAGES if args.stage == "all" else (args.stage,)
+    stages = (STAGES if args.adapt else DEFAULT_STAGES) if args.stage == "all" else (args.stage,)
     out = args.out or Path("runs") / run_name(sac.tyre, sac.layout, sac.seed)
     try:
         state = run(sac, es, out, stages=stages, source=args.source, resume=args.resume,

@@ -242,7 +242,7 @@ class ESConfig:
     routines, within 2 ulp; cheaper rollouts, measured side by side in results/bench_trig.txt). The evaluations
     that keep an actor always run in the default env."""
 
-    iterations: int = 1200  # the plain phase only: the pipeline's robust iterations are its adapt stage's
+    iterations: int = 4000
     population: int = 48
     starts: int = 6
     sigma: float = 0.01
@@ -341,8 +341,7 @@ LATER_OPTIONS: dict[str, Any] = {"perturbed_weight": 1.0, "confirm_cases": 0, "e
 #: run resumed with today's larger ``iterations`` goes on exactly as one run of that budget (tested), so it is
 #: made again by ``--resume`` alone. 2500 -> 4000 ES iterations: every one-command run still improved at 2500
 #: (its kept actor from the last 250 iterations), and the extra 1500 keep the heaviest cell under 60 CPU-minutes.
-#: 4000 -> 1200: the robust iterations moved to the pipeline's adapt stage (agents.pipeline, agents.adaptive).
-EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500, 4000)}
+EARLIER_DEFAULTS: dict[str, tuple[Any, ...]] = {"iterations": (2500,)}
 
 RAMP_STEPS = 10  # a ramp widens the robust starts in this many equal steps
 #: The driver folder of a fine-tuning's last weights (written when its budget is reached; ``best/`` is the kept

@@ -10,22 +10,19 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    budget (``timesteps``), SAC trains on, ``extend_steps`` at a time, up to ``max_timesteps`` (twice ``timesteps``
    by default). Measured: dirt RWD seed 2 had not finished once after
    80k steps, and its ES then stayed at 0 % finished.
-2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`):
-   its plain phase (``ESConfig.plain_iterations``, the whole default budget ``ESConfig.iterations``), fitness =
-   manoeuvre time over ``RANDOM_START`` starts on the cell's own car: tens of per cent to a few per cent from the
-   optimum. Its last weights (``es/last/``) go on to the next stage.
-3. ``adapt/``: the adaptive stages of :mod:`agents.adaptive` (:class:`AdaptConfig`) from those weights: the robust
-   ES with the car's model errors as extra actor inputs (privileged), an estimator of those errors from the
-   observations, and the robust ES again with the estimate in the loop (student). Robust: model errors, wide
-   starts and sensor noise drawn from :data:`agents.finetune.TRAINING_ENVELOPE` in every iteration, the nominal
-   time the objective. Its student is the default driver (variant ``sac-es``, an :class:`agents.adaptive.
-   AdaptiveDriver`, ``adaptive.npz``). Why this order: a driver that does not know the car has to be safe on every
-   car of the envelope at once (results/tradeoff.md, results/grip.md); told the car it kept robust iterates
-   nearer the optimum (results/adaptation.md), and the student keeps that with the estimate alone.
-
-Before the adapt stage was the default (``ESConfig.iterations`` 4000, ``EARLIER_DEFAULTS``) the ES stage ran on
-past its plain phase with robust iterations and its kept actor was the driver; ``--stage es`` with
-``--es-iterations 4000`` still makes such a driver.
+2. ``es/``: evolution strategies on that actor's weights (:func:`agents.finetune.finetune`, :class:`ESConfig`),
+   fitness = manoeuvre time over randomised starts that include model errors, wide starts and sensor noise drawn
+   from :data:`agents.finetune.TRAINING_ENVELOPE` after its plain phase (``ESConfig.perturbed_weight`` weighs them
+   against the nominal start). Its kept actor is the default driver (variant ``sac-es``); its last weights are
+   ``es/last/``.
+3. ``adapt/``, only with ``--adapt`` (``stages`` :data:`STAGES`): the adaptive stages of :mod:`agents.adaptive`
+   (:class:`AdaptConfig`) from the ES stage's last weights: the robust ES with the car's model errors as extra
+   actor inputs (privileged), an estimator of those errors from the observations, and the robust ES again with
+   the estimate in the loop (student); its student is then the driver (an :class:`agents.adaptive.AdaptiveDriver`,
+   ``adaptive.npz``). Meant after the ES stage's plain phase alone (``--es-iterations 1200 --adapt``: the adapt
+   stage's ES is robust). Not the default: measured on three cells from scratch it came nearer the optimum than
+   the default recipe in one (gravel AWD), not in the other two, and took more CPU time than the 60-minute budget
+   (README, training section).
 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
 steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.
@@ -62,7 +59,8 @@ from .adaptive import AdaptConfig
 from .config import TrainConfig, repo_relative
 from .finetune import CHECKPOINT, LAST, ESConfig
 
-STAGES = ("sac", "es", "adapt")
+STAGES = ("sac", "es", "adapt")  # every stage, in order
+DEFAULT_STAGES = ("sac", "es")  # what python train.py runs; --adapt appends the adapt stage (module docstring)
 DRIVER = "driver"
 STATE = "pipeline.json"
 
@@ -125,8 +123,8 @@ def _flag(name: str, value: Any) -> str:
 def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None,
                  adapt: AdaptConfig | None = None) -> str:
     """The flags of the SAC, ES and adapt settings that differ from what ``python train.py`` uses without them (the
-    cell's defaults of agents/sac.toml, :class:`ESConfig`, :class:`AdaptConfig`); the seeds are the run seed's,
-    not flags."""
+    cell's defaults of agents/sac.toml, :class:`ESConfig`, :class:`AdaptConfig`; ``adapt`` given: ``--adapt``, the
+    run has the adapt stage); the seeds are the run seed's, not flags."""
     from .config import resolve
 
     out = ""
@@ -140,8 +138,8 @@ def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None,
                        if getattr(es, f.name) != getattr(plain, f.name))
     if adapt is not None:
         default_adapt = AdaptConfig(seed=adapt.seed)
-        out += "".join(_flag("adapt-" + f.name.replace("_", "-"), getattr(adapt, f.name)) for f in fields(adapt)
-                       if getattr(adapt, f.name) != getattr(default_adapt, f.name))
+        out += " --adapt" + "".join(_flag("adapt-" + f.name.replace("_", "-"), getattr(adapt, f.name))
+                                    for f in fields(adapt) if getattr(adapt, f.name) != getattr(default_adapt, f.name))
     return out
 
 
@@ -200,7 +198,7 @@ def _read_state(run_dir: Path) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.exists() else {"stages": {}}
 
 
-def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = STAGES,
+def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...] = DEFAULT_STAGES,
         source: str | None = None, resume: bool = False, progress: bool = True, log: Any = print,
         selection: Selection | None = None, adapt: AdaptConfig | None = None) -> dict[str, Any]:
     """Run (or resume) the pipeline in ``run_dir``; returns ``pipeline.json``'s content. ``stages`` picks stages
@@ -210,16 +208,19 @@ def run(sac: TrainConfig, es: ESConfig, run_dir: Path, *, stages: tuple[str, ...
     selection = selection or Selection()
     adapt = adapt or AdaptConfig(seed=sac.seed)
     adapt.check()
-    selection.check(es if stages == STAGES and source is None else None)
+    whole = stages in (DEFAULT_STAGES, STAGES) and source is None
+    selection.check(es if whole else None)
     _check_folder(run_dir, stages, source, resume)
     git_commit()  # the code this process runs, before the checkout can move on
-    if stages != STAGES or source is not None:
+    if not whole:
         return _run_one(sac, es, Path(run_dir), adapt, stages=stages, source=source, resume=resume,
                         progress=progress, log=log, command=None)
+    adapted = adapt if "adapt" in stages else None
     if selection.candidates == 1:
-        return _run_one(sac, es, Path(run_dir), adapt, resume=resume, progress=progress, log=log,
-                        command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapt))
-    return _run_candidates(sac, es, Path(run_dir), selection, adapt, resume=resume, progress=progress, log=log)
+        return _run_one(sac, es, Path(run_dir), adapt, stages=stages, resume=resume, progress=progress, log=log,
+                        command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapted))
+    return _run_candidates(sac, es, Path(run_dir), selection, adapt, stages, resume=resume, progress=progress,
+                           log=log)
 
 
 def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, resume: bool) -> None:
@@ -239,13 +240,14 @@ def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, re
         raise FileNotFoundError(f"--resume: {run_dir} does not exist; start without --resume")
 
 
-def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Selection, adapt: AdaptConfig, *,
-                    resume: bool, progress: bool, log: Any) -> dict[str, Any]:
+def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Selection, adapt: AdaptConfig,
+                    stages: tuple[str, ...], *, resume: bool, progress: bool, log: Any) -> dict[str, Any]:
     """The candidates of one run (module docstring): each to the screen, then the kept one to the end."""
     run_dir.mkdir(parents=True, exist_ok=True)
     state = _read_state(run_dir)
-    state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(STAGES),
-                 command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapt),
+    adapted = adapt if "adapt" in stages else None
+    state.update(tyre=sac.tyre, layout=sac.layout, seed=sac.seed, stages_requested=list(stages),
+                 command=command_line(sac.tyre, sac.layout, sac.seed, selection, sac, es, adapted),
                  selection=asdict(selection))
     write_atomic(run_dir / STATE, json.dumps(state, indent=2))
     seeds = selection.seeds(sac.seed)
@@ -255,9 +257,9 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         folder = run_dir / candidate_name(seed)
         log(f"candidate {folder.name} ({seeds.index(seed) + 1} of {len(seeds)}): to the screen at "
             f"{selection.screen_iterations} ES iterations")
-        _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, replace(adapt, seed=seed),
+        _run_one(replace(sac, seed=seed), replace(es, seed=seed), folder, replace(adapt, seed=seed), stages=stages,
                  resume=folder.exists() and any(folder.iterdir()), progress=progress, log=log,
-                 command=_candidate_command(sac, es, adapt, seed), stop_es_at=selection.screen_iterations)
+                 command=_candidate_command(sac, es, adapted, seed), stop_es_at=selection.screen_iterations)
         screened[folder.name] = _with_earlier_counts(screen(folder, selection), earlier.get(folder.name))
     kept = min(screened, key=lambda name: _screen_key(screened[name]))
     state["candidates"], state["kept"] = screened, kept
@@ -266,14 +268,15 @@ def _run_candidates(sac: TrainConfig, es: ESConfig, run_dir: Path, selection: Se
         + f" -> {kept} goes on")
     seed = screened[kept]["seed"]
     inner = _run_one(replace(sac, seed=seed), replace(es, seed=seed), run_dir / kept, replace(adapt, seed=seed),
-                     resume=True, progress=progress, log=log, command=_candidate_command(sac, es, adapt, seed))
+                     stages=stages, resume=True, progress=progress, log=log,
+                     command=_candidate_command(sac, es, adapted, seed))
     others = [s for name, s in screened.items() if name != kept]
     state["stages"] = {
         "screen": {"candidates": [s["seed"] for s in others],
                    **{key: round(sum(s[key] for s in others), 1) for key in ("cpu_seconds", "wall_seconds")},
                    **{key: (None if any(s[key] is None for s in others) else sum(s[key] for s in others))
                       for key in ("env_steps", "episodes")}},
-        **{name: inner["stages"][name] for name in STAGES}}
+        **{name: inner["stages"][name] for name in stages}}
     _write_driver(run_dir, state, replace(sac, seed=seed), run_dir / kept)
     return state
 
@@ -293,9 +296,9 @@ def candidate_name(seed: int) -> str:
     return f"seed{seed}"
 
 
-def _candidate_command(sac: TrainConfig, es: ESConfig, adapt: AdaptConfig, seed: int) -> str:
+def _candidate_command(sac: TrainConfig, es: ESConfig, adapt: AdaptConfig | None, seed: int) -> str:
     return command_line(sac.tyre, sac.layout, seed, Selection(candidates=1), replace(sac, seed=seed),
-                        replace(es, seed=seed), replace(adapt, seed=seed))
+                        replace(es, seed=seed), None if adapt is None else replace(adapt, seed=seed))
 
 
 def _time_text(value: float | None) -> str:
@@ -358,7 +361,7 @@ def screen(folder: Path, selection: Selection) -> dict[str, Any]:
 
 
 def _run_one(sac: TrainConfig, es: ESConfig, run_dir: Path, adapt: AdaptConfig, *,
-             stages: tuple[str, ...] = STAGES, source: str | None = None, resume: bool = False,
+             stages: tuple[str, ...] = DEFAULT_STAGES, source: str | None = None, resume: bool = False,
              progress: bool = True, log: Any = print, command: str | None,
              stop_es_at: int | None = None) -> dict[str, Any]:
     """One run of the stages in ``run_dir`` (the whole pipeline with one candidate, a candidate of several, or a

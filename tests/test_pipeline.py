@@ -21,11 +21,13 @@ TINY_SAC = ["--timesteps", "400", "--learning-starts", "100", "--eval-freq", "20
             "--eval-starts", "1", "--max-timesteps", "400"]  # no extension: a tiny actor never finishes
 TINY_ES = ["--es-iterations", "2", "--es-eval-every", "1", "--es-eval-starts", "2", "--es-model-pool", "2",
            "--es-population", "4", "--es-starts", "3"]
-TINY_ADAPT = ["--adapt-privileged-iterations", "2", "--adapt-student-iterations", "2", "--adapt-eval-every", "1",
+TINY_ADAPT = ["--adapt", "--adapt-privileged-iterations", "2", "--adapt-student-iterations", "2",
+              "--adapt-eval-every", "1",
               "--adapt-validation", "2", "--adapt-collect-models", "2", "--adapt-collect-starts", "2",
               "--adapt-rounds", "1", "--adapt-epochs", "1", "--adapt-population", "4", "--adapt-starts", "3",
               "--adapt-model-pool", "2", "--adapt-hidden", "8"]
-TINY_ES += TINY_ADAPT  # every whole-pipeline run of these tests ends with a tiny adapt stage
+TINY_ES_PLAIN = list(TINY_ES)  # the default pipeline: SAC, then ES (its kept actor the driver)
+TINY_ES += TINY_ADAPT  # the whole-pipeline runs of these tests but the candidates' end with a tiny adapt stage
 ONE = ["--candidates", "1"]  # one candidate: the tests of the stages themselves
 TINY_SCREEN = ["--screen-iterations", "1", "--screen-window", "1"]  # two candidates, screened after 1 ES iteration
 
@@ -264,7 +266,7 @@ def test_results_print_dnf_with_the_reason():
 @pytest.fixture(scope="module")
 def two_candidates(tmp_path_factory):
     out = tmp_path_factory.mktemp("candidates") / "run"
-    done = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), *TINY_SAC, *TINY_ES,
+    done = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), *TINY_SAC, *TINY_ES_PLAIN,
                  *TINY_SCREEN)
     assert done.returncode == 0, done.stderr[-3000:]
     return out, done
@@ -292,9 +294,9 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
     meta = json.loads((out / "driver" / "meta.json").read_text())
     assert meta["command"].startswith("python train.py --tyre 2 --layout fwd --seed 1 --screen-iterations 1 "
                                       "--screen-window 1 --timesteps 400")
-    assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", "--seed", "1", *TINY_SAC, *TINY_ES,
+    assert same_settings(meta["command"], ["--tyre", "2", "--layout", "fwd", "--seed", "1", *TINY_SAC, *TINY_ES_PLAIN,
                                            *TINY_SCREEN])
-    assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es", "adapt"}
+    assert meta["kept_seed"] == scores[kept]["seed"] and set(meta["stages"]) == {"screen", "sac", "es"}
     assert meta["stages"]["es"]["iterations"] == 2
     # the budget holds the other candidate's work up to the screen: its SAC stage and its first ES iteration
     assert meta["stages"]["screen"]["cpu_seconds"] == pytest.approx(scores[other]["cpu_seconds"], abs=0.1)
@@ -305,14 +307,15 @@ def test_two_candidates_are_screened_and_the_kept_one_is_finished(two_candidates
     # the kept candidate, paused at the screen and resumed, ends exactly like one uninterrupted run of its seed
     alone = tmp_path / "alone"
     single = train("--tyre", "2", "--layout", "fwd", "--seed", str(meta["kept_seed"]), "--out", str(alone),
-                   *TINY_SAC, *TINY_ES, *ONE)
+                   *TINY_SAC, *TINY_ES_PLAIN, *ONE)
     assert single.returncode == 0, single.stderr[-3000:]
     with np.load(alone / "es" / "es_state.npz") as first, np.load(out / kept / "es" / "es_state.npz") as second:
         assert all(np.array_equal(first[k], second[k]) for k in ("theta", "m", "v", "t", "iteration"))
-    with np.load(alone / "driver" / "adaptive.npz") as a, np.load(out / "driver" / "adaptive.npz") as b:
-        assert all(np.array_equal(a[k], b[k]) for k in a.files)
+    a = torch.load(alone / "driver" / "policy.pt", weights_only=True)  # the default pipeline: the ES actor
+    b = torch.load(out / "driver" / "policy.pt", weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a) and meta["driver"] == "actor"
     again = train("--tyre", "2", "--layout", "fwd", "--seed", "1", "--out", str(out), "--resume", *TINY_SAC,
-                  *TINY_ES, *TINY_SCREEN)
+                  *TINY_ES_PLAIN, *TINY_SCREEN)
     assert again.returncode == 0 and "already at the screen" in again.stdout, again.stdout[-3000:]
     assert "stage es: already done" in again.stdout
     # resuming the finished run keeps what it recorded of each candidate at the screen (the kept one ran past it)
@@ -407,7 +410,7 @@ def test_the_adapt_stage_alone_starts_from_a_given_driver(tiny_run, tmp_path):
     out, _ = tiny_run
     alone = tmp_path / "adapt_only"
     done = train("--tyre", "2", "--layout", "fwd", "--out", str(alone), "--stage", "adapt", "--from",
-                 str(out / "es" / "last"), *TINY_ADAPT)
+                 str(out / "es" / "last"), *TINY_ADAPT[1:])
     assert done.returncode == 0, done.stderr[-3000:]
     meta = json.loads((alone / "driver" / "meta.json").read_text())
     assert meta["from_scratch"] is False and meta["command"] is None and set(meta["stages"]) == {"adapt"}

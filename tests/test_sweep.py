@@ -17,13 +17,9 @@ from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREEN = "--screen-iterations 1 --screen-window 1"  # each run: two candidates, screened after one ES iteration
-# no step decay: the test gives the runs a larger budget
 TINY = ("--timesteps 300 --max-timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 "
         "--eval-starts 1 --es-iterations 2 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 "
-        f"--es-starts 2 --es-decay-iterations 0 {SCREEN} --adapt-privileged-iterations 1 "
-        "--adapt-student-iterations 1 --adapt-eval-every 1 --adapt-validation 1 --adapt-collect-models 1 "
-        "--adapt-collect-starts 1 --adapt-rounds 1 --adapt-epochs 1 --adapt-population 2 --adapt-starts 2 "
-        "--adapt-model-pool 1 --adapt-hidden 4")
+        f"--es-starts 2 --es-decay-iterations 0 {SCREEN}")  # no step decay: the test gives the runs a larger budget
 
 
 def sweep(tmp_path, *extra, train_args=TINY):
