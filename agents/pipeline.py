@@ -21,8 +21,8 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    the estimate in the loop (student); its student is then the driver (an :class:`agents.adaptive.AdaptiveDriver`,
    ``adaptive.npz``). Meant after the ES stage's plain phase alone (``--es-iterations 1200 --adapt``: the adapt
    stage's ES is robust). Not the default: measured on three cells from scratch it came nearer the optimum than
-   the default recipe in one (gravel AWD), not in the other two, and took more CPU time than the 60-minute budget
-   (README, training section).
+   the default recipe in one (gravel AWD), not in the other two, and two of the three runs took more CPU time than
+   the 60-minute budget (README, training section).
 
 ``driver/`` then holds the final driver with ``meta.json`` (command, budget, CPU and wall seconds per stage, env
 steps and episodes, git commit, thread settings, package versions). ``pipeline.json`` records each finished stage.
