@@ -58,7 +58,7 @@ class SACDriver:
 
 #: Shipped driver families, all but the last pure RL (no optimal-control data in training):
 #: "sac-es" (the default): the SAC actors fine-tuned by evolution strategies on the manoeuvre time
-#: (agents.finetune; made since the adapt stage: its adaptive ES, agents.adaptive), in agents/models/sac-es/;
+#: (agents.finetune; with ``train.py --adapt``, its adaptive ES, agents.adaptive), in agents/models/sac-es/;
 #: "sac": the SAC actors as ``train.py`` left them, in agents/models/;
 #: "sac-demo": the OCP-assisted variant, started from demonstrations of the optimum (agents.demos), in
 #: agents/models/sac-demo/.
@@ -80,7 +80,7 @@ def model_folder(tyre: int, layout: str, variant: str = DEFAULT_VARIANT, root: P
 
 
 #: The weights file of each kind of driver folder: an SAC actor (:class:`SACDriver`) or an adaptive driver
-#: (:class:`agents.adaptive.AdaptiveDriver`, the default drivers made by ``python train.py``).
+#: (:class:`agents.adaptive.AdaptiveDriver`, what ``python train.py --adapt`` makes).
 WEIGHT_FILES = ("policy.pt", "adaptive.npz")
 
 
@@ -102,14 +102,13 @@ def load_folder(folder: str | Path) -> Any:
 
 
 def actor_default(tyre: int, layout: str) -> Path:
-    """The shipped default driver folder of a cell where it is an SAC actor (a default made before the pipeline's
-    adapt stage): what the analyses that move an actor's weights start from (eval.tradeoff, eval.adaptation).
-    ValueError naming the cell where the default is an adaptive driver."""
+    """The shipped default driver folder of a cell where it is an SAC actor (made without ``--adapt``): what the
+    analyses that move an actor's weights start from (eval.tradeoff, eval.adaptation). ValueError naming the cell
+    where the default is an adaptive driver."""
     folder = model_folder(tyre, layout)
     if weights_file(folder).name != "policy.pt":
-        raise ValueError(f"the default driver of {tyre}-{layout} ({folder}) is an adaptive driver, made by today's "
-                         "python train.py; this analysis starts from an SAC actor (a default made before the adapt "
-                         "stage)")
+        raise ValueError(f"the default driver of {tyre}-{layout} ({folder}) is an adaptive driver (python train.py "
+                         "--adapt); this analysis starts from an SAC actor (a default made without --adapt)")
     return folder
 
 
@@ -117,9 +116,9 @@ def load(tyre: int, layout: str, variant: str = DEFAULT_VARIANT) -> Any:
     """The shipped driver of a cell: by default the fine-tuned one (``agents/models/sac-es/tyre<T>_<layout>/``),
     with ``variant="sac"`` the SAC actor before fine-tuning (``agents/models/tyre<T>_<layout>/``), with
     ``variant="sac-demo"`` the OCP-assisted one (``agents/models/sac-demo/tyre<T>_<layout>/``). Each folder's
-    ``meta.json`` holds the exact command that made it. A default driver made by today's ``python train.py`` is an
+    ``meta.json`` holds the exact command that made it. A driver made with ``python train.py ... --adapt`` is an
     :class:`agents.adaptive.AdaptiveDriver` (call ``reset()`` before each run, as ``uturn_env.evaluation.rollout``
-    does), one made before the adapt stage an :class:`SACDriver` (:func:`load_folder`)."""
+    does), one made without it an :class:`SACDriver` (:func:`load_folder`)."""
     folder = model_folder(tyre, layout, variant)
     if not folder.exists():
         raise FileNotFoundError(f"no shipped {variant} driver for tyre {tyre}, layout {layout!r} "

@@ -84,10 +84,11 @@ class AdaptConfig:
     """Settings of one adaptive run (saved as ``adaptive.json``). The ES settings not named here are
     :class:`agents.finetune.ESConfig`'s defaults (pool, envelope, hard cases, ...), without its plain phase.
 
-    The defaults are the pipeline's adapt stage (``python train.py``, :mod:`agents.pipeline`): 1600 privileged and
-    400 student iterations after the 1200 plain ES iterations keep the heaviest cells inside the 60 CPU-minute
-    budget of a whole run (results/adaptation.md was made from the shipped drivers with 1500 and 500, its rows
-    record their settings)."""
+    The defaults are the pipeline's adapt stage (``python train.py --es-iterations 1200 --adapt``,
+    :mod:`agents.pipeline`): 1600 privileged and 400 student iterations, as many robust iterations after the plain
+    phase as the budget was meant to hold (measured: two of three cells over the 60 CPU-minutes; README training
+    section). results/adaptation.md was made from the shipped drivers with 1500 and 500; its rows record their
+    settings."""
 
     privileged_iterations: int = 1600
     student_iterations: int = 400
@@ -328,16 +329,14 @@ class Runner:
         nominal = rollout(UTurnEnv(**self.config.env_kwargs()), driver, seed=0)
         time_ = nominal.time if nominal.finished else math.nan
         best = optimum_time(self.config.tyre, self.config.layout)
-        if beat is not None and not time_ < beat:
-            return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
-                    "validation_finished": None, "validation_cases": len(self.cases),
-                    "termination": nominal.termination}
-        finished = 0
-        for case in self.cases:
-            ok = drive_case(driver, case, self.config)
-            finished += ok
-            if not ok and stop_on_fail:
-                break
+        finished: int | None = None
+        if beat is None or time_ < beat:
+            finished = 0
+            for case in self.cases:
+                ok = drive_case(driver, case, self.config)
+                finished += ok
+                if not ok and stop_on_fail:
+                    break
         return {"time": time_, "gap_percent": 100 * (time_ / best - 1) if best else math.nan,
                 "validation_finished": finished, "validation_cases": len(self.cases),
                 "termination": nominal.termination}

@@ -5,8 +5,8 @@ Copies what inference needs (the weights: policy.pt or adaptive.npz; config.json
 package versions; the learning curves: ``es.csv`` and, from the adapt stage, ``privileged.jsonl``,
 ``student.jsonl``) of
 
-* the final driver (``<run>/driver``: the adapt stage's student, or in a run made before the adapt stage the ES
-  stage's kept actor) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
+* the final driver (``<run>/driver``: the ES stage's kept actor, or with ``--adapt`` the adapt stage's
+  student) to ``agents/models/sac-es/tyre<T>_<layout>/``: the
   default driver of ``agents.load``;
 * the SAC stage's kept actor of the same run (``<run>/sac/best``; of a run of several candidates, the kept one's
   ``<run>/seed<k>/sac/best``) to ``agents/models/tyre<T>_<layout>/`` (variant ``sac``).

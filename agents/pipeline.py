@@ -228,8 +228,8 @@ def _check_folder(run_dir: Path, stages: tuple[str, ...], source: str | None, re
     unknown = [s for s in stages if s not in STAGES]
     if unknown or not stages:
         raise ValueError(f"unknown stage(s) {unknown or stages!r}: allowed are {', '.join(STAGES)}")
-    if list(stages) != [s for s in STAGES if s in stages] or (
-            len(stages) > 1 and STAGES.index(stages[-1]) - STAGES.index(stages[0]) != len(stages) - 1):
+    first = STAGES.index(stages[0])
+    if tuple(stages) != STAGES[first:first + len(stages)]:
         raise ValueError(f"stages {', '.join(stages)}: give consecutive stages in the order {', '.join(STAGES)}")
     if stages[0] != "sac" and source is None:
         raise ValueError(f"the {stages[0]} stage without the ones before it needs a driver to start from "

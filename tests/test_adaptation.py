@@ -17,8 +17,7 @@ from uturn_env.ocp import load_optimum
 from uturn_env.paper import CELLS, cell_name
 
 ROOT = Path(__file__).resolve().parents[1]
-#: A cell whose shipped default is an SAC actor, what eval.adaptation starts from (one made before the pipeline's
-#: adapt stage; the re-made defaults are adaptive drivers themselves)
+#: A cell whose shipped default is an SAC actor (made without --adapt), what eval.adaptation starts from
 CELL = next(((t, lay) for t, lay in [(4, "awd"), *CELLS] if (model_folder(t, lay) / "policy.pt").exists()), None)
 NAME = cell_name(*CELL) if CELL else ""
 SMALL = AdaptConfig(privileged_iterations=10, student_iterations=10, rounds=1, collect_models=2, collect_starts=2,

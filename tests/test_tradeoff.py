@@ -10,8 +10,7 @@ from eval.tradeoff import cell_rows, to_markdown
 from uturn_env.paper import CELLS, cell_name
 
 ROOT = Path(__file__).resolve().parents[1]
-#: A cell whose shipped default is an SAC actor (made before the pipeline's adapt stage): what eval.tradeoff's
-#: gradient starts from
+#: A cell whose shipped default is an SAC actor (made without --adapt): what eval.tradeoff's gradient starts from
 CELL = next(((t, lay) for t, lay in [(4, "awd"), *CELLS] if (model_folder(t, lay) / "policy.pt").exists()), None)
 NAME = cell_name(*CELL) if CELL else ""
 
