@@ -49,6 +49,7 @@ from uturn_env.evaluation import rollout
 from uturn_env.files import write_atomic
 from uturn_env.params import Perturbation
 from uturn_env.robustness import ENVELOPE, Case, Envelope
+from uturn_env.simulate import DEFAULT_TRIG
 from uturn_env.vector import UTurnVectorEnv
 
 from .config import TrainConfig, cpu_time, load_config, repo_relative
@@ -88,7 +89,9 @@ class AdaptConfig:
     :mod:`agents.pipeline`): 1600 privileged and 400 student iterations, as many robust iterations after the plain
     phase as the budget was meant to hold (measured: two of three cells over the 60 CPU-minutes; README training
     section). results/adaptation.md was made from the shipped drivers with 1500 and 500; its rows record their
-    settings."""
+    settings. ``rollout_trig`` is the population rollouts' sin, cos and atan, as ``ESConfig.rollout_trig`` (the
+    privileged and student iterations and their hard-case mining; the estimator's runs and every evaluation use
+    the default env)."""
 
     privileged_iterations: int = 1600
     student_iterations: int = 400
@@ -107,10 +110,13 @@ class AdaptConfig:
     model_pool: int = 16
     eval_every: int = 10
     seed: int = 0
+    rollout_trig: str = DEFAULT_TRIG
 
     def check(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.type == "str":
+                continue  # rollout_trig: checked by ESConfig (self.es() below)
             if f.type == "int":
                 low = 0 if f.name in ("privileged_iterations", "student_iterations", "seed") else 1
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -125,7 +131,7 @@ class AdaptConfig:
     def es(self) -> ESConfig:
         es = ESConfig(plain_iterations=0, population=self.population, starts=self.starts, sigma=self.sigma,
                       lr=self.lr, perturbed_weight=self.perturbed_weight, eval_every=self.eval_every,
-                      model_pool=self.model_pool, seed=self.seed)
+                      model_pool=self.model_pool, seed=self.seed, rollout_trig=self.rollout_trig)
         es.check()
         return es
 
@@ -289,7 +295,7 @@ class Runner:
             kwargs = self.config.env_kwargs()
             if model >= 0:
                 kwargs = {**kwargs, **self.pool[model].env_kwargs(self.config.tyre)}
-            self._vecs[model, cars] = UTurnVectorEnv(cars, **kwargs)
+            self._vecs[model, cars] = UTurnVectorEnv(cars, **{**kwargs, "trig": self.es.rollout_trig})
         return self._vecs[model, cars]
 
     def rollouts(self, vector: ActorVector, thetas: np.ndarray, starts: list[tuple[int, int]],
@@ -626,7 +632,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True, help="the run folder (the driver ends in OUT/driver)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out (its saved settings)")
     for f in fields(AdaptConfig):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type=int if f.type == "int" else float,
+        p.add_argument(f"--{f.name.replace('_', '-')}", type={"int": int, "str": str}.get(f.type, float),
                        default=getattr(defaults, f.name), help=f"(default {getattr(defaults, f.name)})")
     args = p.parse_args(argv)
     config = AdaptConfig(**{f.name: getattr(args, f.name) for f in fields(AdaptConfig)})

@@ -183,3 +183,22 @@ def test_validation_is_skipped_only_for_evaluations_not_faster_than_the_kept_one
         slower = runner.evaluate(adaptive, beat=beat)
         assert slower["validation_finished"] is None and slower["time"] == full["time"]
         assert kept(slower) == -np.inf
+
+
+def test_rollout_trig_reaches_the_training_rollouts_only(source):
+    # the privileged and student iterations drive the population in the env of rollout_trig (the SIMD sin, cos
+    # and atan are within 2 ulp, so the runs' costs agree closely but not in every bit); the evaluation that keeps
+    # an actor stays in the default env
+    driver, vector, theta = source
+    flat = _perturbed(vector, theta)
+    starts = [(-1, 0), (0, 11), (1, 12)]
+    runs = {}
+    for trig in ("libm", "vector"):
+        runner = Runner(driver.config, AdaptConfig(validation=1, model_pool=2, rollout_trig=trig))
+        runs[trig] = runner.rollouts(vector, flat[None], starts, None)
+        assert {vec._template.integrator.trig for vec in runner._vecs.values()} == {trig}
+    (cost_l, fin_l), (cost_v, fin_v) = runs["libm"], runs["vector"]
+    assert fin_l.all() and (fin_l == fin_v).all()
+    assert np.allclose(cost_l, cost_v, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="rollout_trig must be one of"):
+        AdaptConfig(rollout_trig="fast").check()
