@@ -30,6 +30,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from agents.config import repo_relative, write_atomic  # noqa: E402
 from eval.leaderboard import RESULTS, cells_argument  # noqa: E402
+from uturn_env.paper import CELLS  # noqa: E402
 
 RUNS = Path("runs") / "tradeoff"
 ITERATIONS = 300
@@ -157,8 +158,13 @@ def main(argv: list[str] | None = None) -> None:
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
             futures = [pool.submit(cell_rows, t, lay, args.runs, args.iterations, args.every) for t, lay in cells]
             rows = [f.result() for f in futures]
+    saved = args.out / "tradeoff.json"
+    if saved.exists():  # rows of other cells are kept: --cells re-measures those cells only
+        fresh = {(r["tyre"], r["layout"]) for r in rows}
+        rows += [r for r in json.loads(saved.read_text()) if (r["tyre"], r["layout"]) not in fresh]
+    rows.sort(key=lambda r: CELLS.index((r["tyre"], r["layout"])))
     args.out.mkdir(parents=True, exist_ok=True)
-    write_atomic(args.out / "tradeoff.json", json.dumps(rows, indent=1))
+    write_atomic(saved, json.dumps(rows, indent=1))
     write_atomic(args.out / "tradeoff.md", to_markdown(rows))
     print(to_markdown(rows))
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from agents import model_folder
-from eval.tradeoff import cell_rows, to_markdown
+from eval.tradeoff import cell_rows, main, to_markdown
 from uturn_env.paper import CELLS, cell_name
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,3 +33,13 @@ def test_the_path_starts_at_the_shipped_driver_and_is_not_redone(tmp_path):
     assert (tmp_path / NAME / "tradeoff.json").stat().st_mtime_ns == stamp  # read back, not redone
     text = to_markdown([result])
     assert f"| {CELL[0]}-{CELL[1]} |" in text and f"{start['robust_finished']}/50" in text
+    # --cells re-measures those cells only: the rows of the other cells of an existing tradeoff.json are kept, in
+    # the cell order (the cell's own row is replaced, here by its cached run)
+    shipped = json.loads((ROOT / "results" / "tradeoff.json").read_text())
+    other = next(r for r in shipped if (r["tyre"], r["layout"]) != CELL)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "tradeoff.json").write_text(json.dumps([other, {**other, "tyre": CELL[0], "layout": CELL[1]}]))
+    main(["--cells", NAME, "--iterations", "10", "--every", "10", "--runs", str(tmp_path), "--out", str(out)])
+    rows = json.loads((out / "tradeoff.json").read_text())
+    assert rows == sorted([other, json.loads(json.dumps(result))], key=lambda r: CELLS.index((r["tyre"], r["layout"])))
