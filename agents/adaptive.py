@@ -632,7 +632,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True, help="the run folder (the driver ends in OUT/driver)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out (its saved settings)")
     for f in fields(AdaptConfig):
-        p.add_argument(f"--{f.name.replace('_', '-')}", type={"int": int, "str": str}.get(f.type, float),
+        p.add_argument(f"--{f.name.replace('_', '-')}", type={"int": int, "str": str}.get(str(f.type), float),
                        default=getattr(defaults, f.name), help=f"(default {getattr(defaults, f.name)})")
     args = p.parse_args(argv)
     config = AdaptConfig(**{f.name: getattr(args, f.name) for f in fields(AdaptConfig)})
