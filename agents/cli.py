@@ -11,9 +11,10 @@
     python -m agents.export runs/tyre4_awd                # ship it into agents/models/
 
 ``train.py`` at the top of the repository calls :func:`main`. Stages and folders: see ``agents/pipeline.py``.
-Every field of the SAC configuration (``agents.config.TrainConfig``, whose defaults ``agents/sac.toml`` overrides
-for some cells), of the ES configuration (``agents.finetune.ESConfig``, prefixed ``--es-``) and of the adapt stage
-(``agents.adaptive.AdaptConfig``, prefixed ``--adapt-``) is a flag, generated from the dataclasses.
+Every field of the SAC configuration (``agents.config.TrainConfig``), of the ES configuration
+(``agents.finetune.ESConfig``, prefixed ``--es-``) and of the adapt stage (``agents.adaptive.AdaptConfig``, prefixed
+``--adapt-``) is a flag, generated from the dataclasses; ``agents/recipes.toml`` changes some defaults per cell, and
+says which cells append the adapt stage (``--adapt`` / ``--no-adapt`` decide otherwise).
 """
 
 from __future__ import annotations
@@ -47,14 +48,23 @@ def _default(f: Any) -> Any:
 
 
 def _overridden_fields() -> dict[str, list[str]]:
-    """TrainConfig field -> ``"<cell> <value>"`` for each cell whose block in agents/sac.toml sets it."""
-    from .config import read_cell_overrides
+    """``<table>_<field>`` (table sac, es or adapt) -> ``"<cell> <value>"`` for each cell whose block in
+    agents/recipes.toml sets it; ``adapt`` -> the cells whose pipeline appends the adapt stage."""
+    from .config import read_recipes
 
     out: dict[str, list[str]] = {}
-    for cell, values in read_cell_overrides().items():
-        for name, value in values.items():
-            out.setdefault(name, []).append(f"{cell} {value!r}")
+    for cell, tables in read_recipes().items():
+        for table, values in tables.items():
+            for name, value in (values or {}).items():
+                out.setdefault(f"{table}_{name}", []).append(f"{cell} {value!r}")
+        if tables["adapt"] is not None:
+            out.setdefault("adapt", []).append(cell)
     return out
+
+
+def _help(default: Any, cells: list[str] | None, extra: str = "") -> str:
+    where = f"; agents/recipes.toml: {', '.join(cells)}" if cells else ""
+    return f"(default {default!r}{extra}{where})"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,9 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tyre", type=int, default=4, help="road surface: 1 dry, 2 wet, 3 dirt, 4 gravel (default 4)")
     p.add_argument("--layout", default="awd", help="drivetrain: fwd, rwd or awd (default awd)")
     p.add_argument("--stage", default="all", choices=("all", *STAGES), help="which stage(s) to run (default all)")
-    p.add_argument("--adapt", action="store_true",
-                   help="append the adapt stage (agents.adaptive) to the whole pipeline; measured with "
-                        "--es-iterations 1200 (the ES stage's plain phase), see agents/pipeline.py")
+    overridden = _overridden_fields()
+    cells_adapting = overridden.get("adapt")
+    p.add_argument("--adapt", action=argparse.BooleanOptionalAction, default=None,
+                   help="append the adapt stage (agents.adaptive) to the whole pipeline, or not (--no-adapt); "
+                        "default: the cell's recipe (agents/recipes.toml: "
+                        f"{', '.join(cells_adapting) if cells_adapting else 'no cell'} appends it)")
     p.add_argument("--from", dest="source", help="with --stage es or adapt: the driver folder to start from")
     p.add_argument("--out", type=Path, help="run folder (default runs/tyre<T>_<layout>[_seed<S>])")
     p.add_argument("--resume", action="store_true", help="continue the run in --out after an interruption")
@@ -79,51 +92,46 @@ def build_parser() -> argparse.ArgumentParser:
     for f in fields(Selection):
         pick.add_argument(f"--{f.name.replace('_', '-')}", dest=f"pick_{f.name}", default=None,
                           help=f"(default {_default(f)!r})", **_flag_type(_default(f)))
-    overridden = _overridden_fields()
-    sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; per-cell overrides: agents/sac.toml)")
+    sac = p.add_argument_group("SAC stage (agents.config.TrainConfig; per-cell overrides: agents/recipes.toml)")
     for f in fields(TrainConfig):
         if f.name not in FIXED:
-            cells = overridden.get(f.name)
-            where = f"; agents/sac.toml: {', '.join(cells)}" if cells else ""
             sac.add_argument(f"--{f.name.replace('_', '-')}", dest=f"sac_{f.name}", default=None,
-                             help=f"(default {_default(f)!r}{where})", **_flag_type(_default(f), f.type))
-    es = p.add_argument_group("ES stage (agents.finetune.ESConfig)")
-    for f in fields(ESConfig):
-        if f.name not in ES_SKIP:
-            es.add_argument(f"--es-{f.name.replace('_', '-')}", dest=f"es_{f.name}", default=None,
-                            help=f"(default {_default(f)!r}{', the run seed' if f.name == 'seed' else ''})",
-                            **_flag_type(_default(f)))
-    adapt = p.add_argument_group("adapt stage (agents.adaptive.AdaptConfig)")
-    for f in fields(AdaptConfig):
-        adapt.add_argument(f"--adapt-{f.name.replace('_', '-')}", dest=f"adapt_{f.name}", default=None,
-                           help=f"(default {_default(f)!r}{', the run seed' if f.name == 'seed' else ''})",
-                           **_flag_type(_default(f)))
+                             help=_help(_default(f), overridden.get(f"sac_{f.name}")),
+                             **_flag_type(_default(f), f.type))
+    for title, prefix, kind in (("ES stage (agents.finetune.ESConfig)", "es", ESConfig),
+                                ("adapt stage (agents.adaptive.AdaptConfig)", "adapt", AdaptConfig)):
+        group = p.add_argument_group(title)
+        for f in fields(kind):
+            if f.name not in ES_SKIP:
+                group.add_argument(f"--{prefix}-{f.name.replace('_', '-')}", dest=f"{prefix}_{f.name}", default=None,
+                                   help=_help(_default(f), overridden.get(f"{prefix}_{f.name}"),
+                                              ", the run seed" if f.name == "seed" else ""),
+                                   **_flag_type(_default(f)))
     return p
 
 
 def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, Any, Any]:
-    """Command line -> (arguments, SAC TrainConfig, ESConfig, Selection, AdaptConfig); exits with status 2 and a
-    clear message on bad values."""
-    from .adaptive import AdaptConfig
-    from .config import resolve
-    from .finetune import ESConfig
-    from .pipeline import Selection
+    """Command line -> (arguments, SAC TrainConfig, ESConfig, Selection, AdaptConfig) of the cell's recipe
+    (:func:`agents.pipeline.recipe`; ``arguments.adapt``: whether the whole pipeline appends the adapt stage);
+    exits with status 2 and a clear message on bad values."""
+    from .pipeline import Selection, recipe
 
     parser = build_parser()
     args = parser.parse_args(argv)
     values = vars(args)
+
+    def given(prefix: str) -> dict[str, Any]:
+        return {k[len(prefix):]: v for k, v in values.items() if k.startswith(prefix) and v is not None}
+
     try:
-        sac = resolve(args.tyre, args.layout, {k[4:]: v for k, v in values.items() if k.startswith("sac_")})
-        es_values = {k[3:]: v for k, v in values.items() if k.startswith("es_") and v is not None}
-        es = ESConfig(**{"seed": sac.seed, **es_values})
-        es.check()
-        adapt = AdaptConfig(**{"seed": sac.seed, **{k[6:]: v for k, v in values.items()
-                                                   if k.startswith("adapt_") and v is not None}})
-        adapt.check()
+        sac_values = given("sac_")
+        seed = sac_values.pop("seed", 0)
+        sac, es, adapt, adapting = recipe(args.tyre, args.layout, seed, sac_values, given("es_"), given("adapt_"),
+                                          with_adapt=args.adapt)
         selection = Selection(**{k[5:]: v for k, v in values.items() if k.startswith("pick_") and v is not None})
         whole = args.stage == "all" and args.source is None
-        if args.adapt and not whole:
-            raise ValueError("--adapt appends the adapt stage to the whole pipeline (no --stage, no --from); "
+        if args.adapt is not None and not whole:
+            raise ValueError("--adapt / --no-adapt choose the stages of the whole pipeline (no --stage, no --from); "
                              "the adapt stage alone is --stage adapt --from DRIVER")
         selection.check(es if whole else None)
         if not whole and selection.candidates != 1 and args.pick_candidates is not None:
@@ -131,6 +139,7 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, Any, Any, 
                              "a stage run is one candidate")
     except (ValueError, TypeError) as err:
         parser.error(str(err))  # exit status 2
+    args.adapt = adapting
     return args, sac, es, selection, adapt
 
 

@@ -1,8 +1,11 @@
-"""The SAC configuration of one cell: :class:`TrainConfig`'s defaults, the cell's overrides in ``agents/sac.toml``,
-then the command line's.
+"""The training recipe of one cell: :class:`TrainConfig`'s defaults (SAC), the cell's overrides in
+``agents/recipes.toml``, then the command line's.
 
-The defaults live only in :class:`TrainConfig` (``python train.py --help`` shows them); ``agents/sac.toml`` holds
-nothing but ``[cell.<tyre>-<layout>]`` blocks of the values a cell changes."""
+The defaults live only in the dataclasses (:class:`TrainConfig` here, ``agents.finetune.ESConfig``,
+``agents.adaptive.AdaptConfig``; ``python train.py --help`` shows them); ``agents/recipes.toml`` holds nothing but
+``[cell.<tyre>-<layout>]`` blocks of the values a cell changes: SAC fields in the block itself, ES fields in its
+``.es`` sub-table, and an ``.adapt`` sub-table (AdaptConfig fields, possibly none) where the cell's pipeline appends
+the adapt stage (:func:`read_recipes`; ``agents.pipeline.recipe`` builds the three configurations)."""
 
 from __future__ import annotations
 
@@ -22,13 +25,14 @@ from uturn_env.files import write_atomic  # noqa: F401 - re-exported (its home i
 from uturn_env.paper import CELLS
 from uturn_env.params import get_layout, get_tyre
 
-HYPERPARAMS = Path(__file__).with_name("sac.toml")
+HYPERPARAMS = Path(__file__).with_name("recipes.toml")
+STAGE_TABLES = ("es", "adapt")  # the sub-tables of a cell block (ESConfig, AdaptConfig fields)
 
 
 @dataclass
 class TrainConfig:
     """Everything a training run depends on; saved as ``config.json`` in the run folder. The field defaults are
-    the SAC drivers' hyperparameters (the only place they are set; ``agents/sac.toml`` overrides some per cell)."""
+    the SAC drivers' hyperparameters (the only place they are set; ``agents/recipes.toml`` overrides some per cell)."""
 
     tyre: int = 4
     layout: str = "awd"
@@ -106,13 +110,13 @@ class TrainConfig:
 
 
 def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
-            path: Path = HYPERPARAMS) -> TrainConfig:
+            path: Path | None = None) -> TrainConfig:
     """:class:`TrainConfig`'s defaults, then the cell's block of the hyperparameter file, then ``overrides`` (None
-    values skipped)."""
+    values skipped; ``path`` default: :data:`HYPERPARAMS`)."""
     get_tyre(tyre)
+    path = Path(path or HYPERPARAMS)
     layout = get_layout(layout).name
-    cells = read_cell_overrides(path)
-    merged: dict[str, Any] = dict(cells.get(f"{tyre}-{layout}", {}))
+    merged: dict[str, Any] = dict(cell_recipe(tyre, layout, path)["sac"])
     merged.update({k: v for k, v in (overrides or {}).items() if v is not None})
     merged.update(tyre=int(tyre), layout=layout)
     known = {f.name for f in fields(TrainConfig)}
@@ -140,23 +144,41 @@ def resolve(tyre: int, layout: str, overrides: dict[str, Any] | None = None,
     return config
 
 
-def read_cell_overrides(path: Path = HYPERPARAMS) -> dict[str, dict[str, Any]]:
-    """The ``[cell.<tyre>-<layout>]`` blocks of the hyperparameter file; ValueError on anything else in it (a
-    ``[default]`` block would be a second home of the defaults, which are :class:`TrainConfig`'s)."""
+def read_recipes(path: Path | None = None) -> dict[str, dict[str, Any]]:
+    """The ``[cell.<tyre>-<layout>]`` blocks of the recipe file, each split into ``{"sac": {...}, "es": {...},
+    "adapt": {...} or None}`` (None: no ``.adapt`` sub-table, the cell's pipeline has no adapt stage); ValueError
+    on anything else in it (a ``[default]`` block would be a second home of the defaults, which are the
+    dataclasses'). The field names of the ES and adapt tables are checked where those configurations are built
+    (``agents.pipeline.recipe``). ``path`` default: :data:`HYPERPARAMS`, read at the call."""
+    path = Path(path or HYPERPARAMS)
     try:
         table = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ValueError(f"cannot read the hyperparameter file {path}: {err}") from err
+        raise ValueError(f"cannot read the recipe file {path}: {err}") from err
     extra = sorted(set(table) - {"cell"})
     if extra:
         raise ValueError(f"{path}: unexpected top-level key(s) {extra}; the file holds only [cell.<tyre>-<layout>] "
-                         "blocks (per-cell overrides; the defaults are agents.config.TrainConfig's)")
+                         "blocks (per-cell overrides; the defaults are the dataclasses')")
     cells = table.get("cell", {})
     known = [f"{t}-{lay}" for t, lay in CELLS]
     unknown = sorted(set(cells) - set(known))
     if unknown:
         raise ValueError(f"{path}: unknown cell block(s) {unknown}; allowed are {', '.join(known)}")
-    return cells
+    recipes = {}
+    for cell, block in cells.items():
+        tables = {k: v for k, v in block.items() if isinstance(v, dict)}
+        odd = sorted(set(tables) - set(STAGE_TABLES))
+        if odd:
+            raise ValueError(f"{path}: [cell.{cell}] has unknown sub-table(s) {odd}; allowed are "
+                             f"{', '.join(STAGE_TABLES)}")
+        recipes[cell] = {"sac": {k: v for k, v in block.items() if k not in tables},
+                         "es": dict(tables.get("es", {})), "adapt": tables.get("adapt")}
+    return recipes
+
+
+def cell_recipe(tyre: int, layout: str, path: Path | None = None) -> dict[str, Any]:
+    """One cell's overrides (:func:`read_recipes`; a cell without a block: none, and no adapt stage)."""
+    return read_recipes(path).get(f"{tyre}-{get_layout(layout).name}", {"sac": {}, "es": {}, "adapt": None})
 
 
 def load_config(path: Path) -> TrainConfig:
@@ -176,6 +198,6 @@ def cpu_time() -> float:
 def repo_relative(path: Path) -> Path:
     """``path`` relative to the repository when inside it (recorded commands then work on any clone)."""
     try:
-        return Path(path).resolve().relative_to(HYPERPARAMS.parents[1])
+        return Path(path).resolve().relative_to(Path(__file__).resolve().parents[1])
     except ValueError:
         return Path(path)

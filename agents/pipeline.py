@@ -3,8 +3,9 @@
 Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` by default):
 
 1. ``sac/``: SAC (stable-baselines3) from random weights on the batched env (:func:`agents.training.train`,
-   hyperparameters in ``agents/sac.toml``). It learns to drive the U-turn at all; its actors settle tens of per
-   cent above the optimum (``results/training.md``, "after SAC"). Its best evaluated actor is the SAC-stage
+   hyperparameters: :class:`TrainConfig` and the cell's block of ``agents/recipes.toml``). It learns to drive
+   the U-turn at all; its actors settle tens of per cent above the optimum (``results/training.md``, "after
+   SAC"). Its best evaluated actor is the SAC-stage
    driver (variant ``sac``). ES cannot start from an actor that never finishes (every candidate crashes, the
    fitness barely ranks them), so while the kept actor does not finish every evaluation run at the end of the
    budget (``timesteps``), SAC trains on, ``extend_steps`` at a time, up to ``max_timesteps`` (twice ``timesteps``
@@ -15,7 +16,8 @@ Stages, each in its own sub-folder of the run folder (``runs/tyre<T>_<layout>`` 
    from :data:`agents.finetune.TRAINING_ENVELOPE` after its plain phase (``ESConfig.perturbed_weight`` weighs them
    against the nominal start). Its kept actor is the default driver (variant ``sac-es``); its last weights are
    ``es/last/``.
-3. ``adapt/``, only with ``--adapt`` (``stages`` :data:`STAGES`): the adaptive stages of :mod:`agents.adaptive`
+3. ``adapt/``, where the cell's recipe appends it (an ``.adapt`` table in ``agents/recipes.toml``, :func:`recipe`)
+   or with ``--adapt`` (``stages`` :data:`STAGES`): the adaptive stages of :mod:`agents.adaptive`
    (:class:`AdaptConfig`) from the ES stage's last weights: the robust ES with the car's model errors as extra
    actor inputs (privileged), an estimator of those errors from the observations, and the robust ES again with
    the estimate in the loop (student); its student is then the driver (an :class:`agents.adaptive.AdaptiveDriver`,
@@ -60,9 +62,36 @@ from .config import TrainConfig, repo_relative
 from .finetune import CHECKPOINT, LAST, ESConfig
 
 STAGES = ("sac", "es", "adapt")  # every stage, in order
-DEFAULT_STAGES = ("sac", "es")  # what python train.py runs; --adapt appends the adapt stage (module docstring)
+DEFAULT_STAGES = ("sac", "es")  # what python train.py runs where the cell's recipe has no adapt stage (--adapt: STAGES)
 DRIVER = "driver"
 STATE = "pipeline.json"
+
+
+def recipe(tyre: int, layout: str, seed: int = 0, sac: dict[str, Any] | None = None, es: dict[str, Any] | None = None,
+           adapt: dict[str, Any] | None = None, with_adapt: bool | None = None,
+           path: Path | None = None) -> tuple[TrainConfig, ESConfig, AdaptConfig, bool]:
+    """What ``python train.py --tyre T --layout L --seed S`` trains with: the SAC, ES and adapt configurations (the
+    dataclasses' defaults, then the cell's block of ``agents/recipes.toml``, then ``sac`` / ``es`` / ``adapt``, the
+    command line's values, None skipped; every seed the run seed) and whether the pipeline appends the adapt stage
+    (the cell's ``.adapt`` table, unless ``with_adapt`` says otherwise). ValueError on a bad value, naming it."""
+    from .config import HYPERPARAMS, cell_recipe, resolve
+
+    path = path or HYPERPARAMS
+    cell = cell_recipe(tyre, layout, path)
+    train = resolve(tyre, layout, {**(sac or {}), "seed": seed}, path=path)
+
+    def build(kind: type, table: dict[str, Any], given: dict[str, Any] | None) -> Any:
+        known = {f.name for f in fields(kind)}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown {kind.__name__} field(s) {unknown} in the {train.cell} block; "
+                             f"known: {sorted(known - {'seed'})}")
+        config = kind(**{"seed": seed, **table, **{k: v for k, v in (given or {}).items() if v is not None}})
+        config.check()
+        return config
+
+    return (train, build(ESConfig, cell["es"], es), build(AdaptConfig, cell["adapt"] or {}, adapt),
+            cell["adapt"] is not None if with_adapt is None else bool(with_adapt))
 
 
 def run_name(tyre: int, layout: str, seed: int = 0) -> str:
@@ -120,35 +149,33 @@ def _flag(name: str, value: Any) -> str:
     return f" --{name} {value}"
 
 
-def config_flags(sac: TrainConfig | None = None, es: ESConfig | None = None,
-                 adapt: AdaptConfig | None = None) -> str:
-    """The flags of the SAC, ES and adapt settings that differ from what ``python train.py`` uses without them (the
-    cell's defaults of agents/sac.toml, :class:`ESConfig`, :class:`AdaptConfig`; ``adapt`` given: ``--adapt``, the
-    run has the adapt stage); the seeds are the run seed's, not flags."""
-    from .config import resolve
+def config_flags(sac: TrainConfig, es: ESConfig | None = None, adapt: AdaptConfig | None = None) -> str:
+    """The flags of the SAC, ES and adapt settings that differ from what ``python train.py --tyre T --layout L``
+    uses without them (the cell's :func:`recipe`; ``adapt`` given: the run has the adapt stage, ``--adapt`` where
+    the recipe has none; not given: ``--no-adapt`` where it has one); the seeds are the run seed's, not flags."""
+    default, plain, default_adapt, recipe_adapts = recipe(sac.tyre, sac.layout, sac.seed)
 
-    out = ""
-    if sac is not None:
-        default = resolve(sac.tyre, sac.layout, {"seed": sac.seed})
-        out += "".join(_flag(f.name.replace("_", "-"), getattr(sac, f.name)) for f in fields(sac)
-                       if getattr(sac, f.name) != getattr(default, f.name))
+    def differing(prefix: str, config: Any, reference: Any) -> str:
+        return "".join(_flag(prefix + f.name.replace("_", "-"), getattr(config, f.name)) for f in fields(config)
+                       if f.name != "seed" and getattr(config, f.name) != getattr(reference, f.name))
+
+    out = differing("", sac, default)
     if es is not None:
-        plain = ESConfig(seed=es.seed)
-        out += "".join(_flag("es-" + f.name.replace("_", "-"), getattr(es, f.name)) for f in fields(es)
-                       if getattr(es, f.name) != getattr(plain, f.name))
+        out += differing("es-", es, replace(plain, seed=es.seed))
     if adapt is not None:
-        default_adapt = AdaptConfig(seed=adapt.seed)
-        out += " --adapt" + "".join(_flag("adapt-" + f.name.replace("_", "-"), getattr(adapt, f.name))
-                                    for f in fields(adapt) if getattr(adapt, f.name) != getattr(default_adapt, f.name))
+        out += ("" if recipe_adapts else " --adapt") + differing("adapt-", adapt, replace(default_adapt,
+                                                                                           seed=adapt.seed))
+    elif recipe_adapts:
+        out += " --no-adapt"
     return out
 
 
 def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None,
                  sac: TrainConfig | None = None, es: ESConfig | None = None, adapt: AdaptConfig | None = None) -> str:
     """The one command that makes a shipped driver, with the flags of whatever ``selection``, ``sac``, ``es`` and
-    ``adapt`` set away from their defaults (:func:`config_flags`)."""
+    ``adapt`` set away from the cell's recipe (:func:`config_flags`; no ``sac``: those flags are not written)."""
     return (f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
-            + (selection.flags() if selection else "") + config_flags(sac, es, adapt))
+            + (selection.flags() if selection else "") + (config_flags(sac, es, adapt) if sac is not None else ""))
 
 
 @cache

@@ -5,7 +5,7 @@ import json
 import math
 import subprocess
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +80,7 @@ def test_training_defaults_have_one_home(tmp_path):
     """The defaults are TrainConfig's; the hyperparameter file holds per-cell overrides only."""
     assert resolve(2, "rwd") == TrainConfig(tyre=2, layout="rwd")  # no block: the dataclass defaults
     assert resolve(4, "awd") == TrainConfig(timesteps=100000)
-    second_home = tmp_path / "sac.toml"
+    second_home = tmp_path / "recipes.toml"
     second_home.write_text("[default]\ntimesteps = 1000\n\n[cell.4-awd]\ntimesteps = 100000\n")
     with pytest.raises(ValueError, match=r"unexpected top-level key\(s\) \['default'\]"):
         resolve(1, "awd", path=second_home)
@@ -91,8 +91,75 @@ def test_training_defaults_have_one_home(tmp_path):
     from agents.cli import build_parser
 
     helps = {a.dest: a.help for a in build_parser()._actions}
-    assert helps["sac_timesteps"] == "(default 80000; agents/sac.toml: 4-awd 100000)"
+    assert helps["sac_timesteps"] == "(default 80000; agents/recipes.toml: 4-awd 100000)"
     assert helps["sac_learning_rate"] == "(default 0.0007)"
+
+
+RECIPE = """[cell.4-awd]
+timesteps = 100000
+
+[cell.2-fwd.es]
+iterations = 3200
+rollout_trig = "vector"
+
+[cell.2-fwd.adapt]
+rollout_trig = "vector"
+
+[cell.3-rwd.adapt]
+"""
+
+
+def test_a_cell_recipe_sets_the_es_and_adapt_stages_of_the_plain_command(tmp_path, monkeypatch):
+    """agents/recipes.toml's [cell.T-L.es] and [cell.T-L.adapt] tables: the plain command of that cell trains with
+    them (and appends the adapt stage), its recorded command stays plain, the other cells keep the defaults."""
+    import agents.config
+    from agents.adaptive import AdaptConfig
+    from agents.cli import build_parser, parse
+    from agents.finetune import ESConfig
+    from agents.pipeline import command_line, recipe
+
+    path = tmp_path / "recipes.toml"
+    path.write_text(RECIPE)
+    sac, es, adapt, adapts = recipe(2, "FWD", 3, path=path)
+    assert (es.iterations, es.rollout_trig, es.seed, adapt.rollout_trig, adapt.seed, adapts) == (
+        3200, "vector", 3, "vector", 3, True)
+    assert es == ESConfig(seed=3, iterations=3200, rollout_trig="vector") and sac == TrainConfig(2, "fwd", 3)
+    assert recipe(3, "rwd", path=path)[2:] == (AdaptConfig(), True)  # an empty table: the defaults, appended
+    assert recipe(2, "rwd", path=path)[1:] == (ESConfig(), AdaptConfig(), False)  # no block
+    assert recipe(2, "fwd", path=path, with_adapt=False)[3] is False
+    assert recipe(2, "fwd", 0, es={"iterations": 10, "sigma": None}, path=path)[1].iterations == 10  # flags win
+    monkeypatch.setattr(agents.config, "HYPERPARAMS", path)
+    args, sac, es, selection, adapt = parse(["--tyre", "2", "--layout", "fwd"])
+    assert args.adapt is True and es.iterations == 3200 and adapt.rollout_trig == "vector"
+    assert command_line(2, "fwd", 0, selection, sac, es, adapt) == "python train.py --tyre 2 --layout fwd"
+    assert command_line(2, "fwd", 0, selection, sac, es, None) == "python train.py --tyre 2 --layout fwd --no-adapt"
+    assert parse(["--tyre", "2", "--layout", "fwd", "--no-adapt"])[0].adapt is False
+    # the same settings in a cell whose recipe has none of them are flags
+    other = recipe(2, "rwd", es={"iterations": 3200, "rollout_trig": "vector"}, adapt={"rollout_trig": "vector"})
+    assert command_line(2, "rwd", 0, selection, *other[:3]) == (
+        "python train.py --tyre 2 --layout rwd --es-iterations 3200 --es-rollout-trig vector --adapt "
+        "--adapt-rollout-trig vector")
+    assert command_line(2, "fwd", 0, selection, sac, replace(es, iterations=4000), adapt) == (
+        "python train.py --tyre 2 --layout fwd --es-iterations 4000")
+    helps = {a.dest: a.help for a in build_parser()._actions}
+    assert helps["es_iterations"] == "(default 4000; agents/recipes.toml: 2-fwd 3200)"
+    assert helps["adapt_rollout_trig"] == "(default 'libm'; agents/recipes.toml: 2-fwd 'vector')"
+    assert "2-fwd, 3-rwd appends it" in helps["adapt"]
+
+
+def test_a_bad_cell_recipe_is_named(tmp_path):
+    from agents.pipeline import recipe
+
+    path = tmp_path / "recipes.toml"
+    path.write_text("[cell.2-fwd.ES]\niterations = 3200\n")
+    with pytest.raises(ValueError, match=r"\[cell.2-fwd\] has unknown sub-table\(s\) \['ES'\]; allowed are es, adapt"):
+        recipe(2, "fwd", path=path)
+    path.write_text("[cell.2-fwd.es]\niteration = 3200\n")
+    with pytest.raises(ValueError, match=r"unknown ESConfig field\(s\) \['iteration'\] in the 2-fwd block"):
+        recipe(2, "fwd", path=path)
+    path.write_text("[cell.2-fwd.adapt]\nhistory = 0\n")
+    with pytest.raises(ValueError, match="history"):
+        recipe(2, "fwd", path=path)
 
 
 def test_corrupt_model_file_gives_clear_error(tmp_path):
@@ -232,15 +299,20 @@ MADE_BEFORE_THE_SETTINGS_RECORD = "made before meta.json recorded the run's sett
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
 def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
-    from agents.finetune import EARLIER_DEFAULTS, LATER_OPTIONS, ESConfig
+    from agents.finetune import EARLIER_DEFAULTS, LATER_OPTIONS
+    from agents.pipeline import recipe
 
     meta = _meta(tyre, layout)
     if "settings" not in meta:
         pytest.xfail(MADE_BEFORE_THE_SETTINGS_RECORD)
     seed = meta.get("kept_seed", meta["seed"])
+    sac, es, adapt, adapts = recipe(tyre, layout, seed)  # the cell's recipe today (agents/recipes.toml)
     recorded = {**LATER_OPTIONS, **meta["settings"]["es"]}  # an option added since the record: its earlier value
-    today = json.loads(json.dumps(asdict(ESConfig(seed=seed))))
-    assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(resolve(tyre, layout, {"seed": seed}))))
+    today = json.loads(json.dumps(asdict(es)))
+    assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(sac)))
+    # the adapt stage where the recipe appends it, with its settings; none where it does not
+    assert ("adapt" in meta["stages"]) == adapts
+    assert meta["settings"].get("adapt") == (json.loads(json.dumps(asdict(adapt))) if adapts else None)
     assert recorded.keys() == today.keys()
     changed = sorted(k for k in today if recorded[k] != today[k])
     # the only differences allowed: options added or whose default changed after the record, at their earlier value

@@ -39,7 +39,7 @@ def shipped(folder: str, patterns: tuple[str, ...]) -> list[str]:
 
 def test_wheel_carries_packages_data_and_drivers(wheel_names):
     expected = (shipped("uturn_env", ("**/*.py", "data/optima/*.npz", "data/env_optima/*.npz", "ocp/references/*.npz"))
-                + shipped("agents", ("**/*.py", "sac.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.npz",
+                + shipped("agents", ("**/*.py", "recipes.toml", "zoo/*.yml", "models/**/*.pt", "models/**/*.npz",
                                      "models/**/*.json", "models/**/*.csv", "models/**/*.jsonl"))
                 + shipped("eval", ("*.py", "*.md")))
     weights = [name for name in expected if name.endswith(("policy.pt", "adaptive.npz"))]

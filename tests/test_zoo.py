@@ -32,7 +32,7 @@ def zoo_entry() -> dict:
 
 def test_zoo_file_has_the_training_defaults():
     entry = zoo_entry()
-    default = resolve(1, "awd")  # a cell without its own block in agents/sac.toml: TrainConfig's defaults
+    default = resolve(1, "awd")  # a cell without its own block in agents/recipes.toml: TrainConfig's defaults
     assert default == TrainConfig(tyre=1, layout="awd")
     for zoo_key, field in ZOO_KEYS.items():
         assert entry[zoo_key] == getattr(default, field), zoo_key

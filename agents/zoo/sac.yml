@@ -1,7 +1,7 @@
 # SAC hyperparameters of UTurn-v0 for the RL Baselines3 Zoo (rl_zoo3): agents.config.TrainConfig's defaults.
 #   python -m rl_zoo3.train --algo sac --env UTurn-v0 --gym-packages uturn_env \
 #       --conf-file agents/zoo/sac.yml --env-kwargs tyre:4 layout:"'awd'"
-# The cell (tyre 1-4, layout awd / fwd / rwd) comes from --env-kwargs; agents/sac.toml's per-cell blocks change
+# The cell (tyre 1-4, layout awd / fwd / rwd) comes from --env-kwargs; agents/recipes.toml's per-cell blocks change
 # only n_timesteps (4-awd: 100000), pass it with -n. The zoo uses one DummyVecEnv of n_envs cars, where train.py uses
 # the native batched env: the same transitions, per step and per update.
 UTurn-v0:
