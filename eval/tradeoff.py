@@ -3,15 +3,17 @@
     python -m eval.tradeoff                                  # the 12 cells -> results/tradeoff.{md,json}
     python -m eval.tradeoff --cells 4-awd,2-rwd --jobs 2     # runs in runs/tradeoff/<cell>, resumable
 
-From each cell's shipped default driver (``agents.load``) the analytic nominal-time gradient (:mod:`agents.gradient`,
-its ``GradConfig`` defaults: the Table 3 start and randomised starts of the cell's own car, ``--iterations``)
-pulls the time down on the nominal car only. The iterates at iteration 0 (the shipped driver) and every
-``--every`` iterations, and the one the gradient run keeps (the ES stage's rule on the nominal start and 20
-randomised starts: finish every run first, then the nominal time), each drive the Table 3 start and the 50 runs
-of the robustness set (:func:`uturn_env.robustness.robustness_set`, the leaderboard's). So each row is a measured
-path from the robust default towards a faster driver trained without the envelope: how far from the optimum the
-cell's driver gets, and how many robustness runs it gives up on the way. A cell whose path reaches the 2 % goal
-only by leaving the road in the set is one that, at this driver, cannot have both (README, training section).
+From each cell's shipped default driver (``agents.load``) the analytic nominal-time gradient
+(:mod:`agents.gradient`, its ``GradConfig`` defaults: the Table 3 start and randomised starts of the cell's own car,
+``--iterations``) pulls the time down on the nominal car only (where the default is an adaptive driver,
+``agents.adaptive``, there is no SAC actor to move: its row is the shipped driver alone, iteration 0, marked
+adaptive). The iterates at iteration 0 (the shipped driver) and every ``--every`` iterations, and the one the
+gradient run keeps (the ES stage's rule on the nominal start and 20 randomised starts: finish every run first, then
+the nominal time), each drive the Table 3 start and the 50 runs of the robustness set
+(:func:`uturn_env.robustness.robustness_set`, the leaderboard's). So each row is a measured path from the robust
+default towards a faster driver trained without the envelope: how far from the optimum the cell's driver gets, and
+how many robustness runs it gives up on the way. A cell whose path reaches the 2 % goal only by leaving the road in
+the set is one that, at this driver, cannot have both (README, training section).
 
 A finished cell's rows are kept in its run folder (``tradeoff.json``) and not redone; a killed gradient run resumes
 from its checkpoint.
@@ -53,20 +55,8 @@ def cell_rows(tyre: int, layout: str, runs: Path = RUNS, iterations: int = ITERA
     from uturn_env.robustness import robustness_set
 
     torch.set_num_threads(1)
-    out = runs / cell_name(tyre, layout)
-    done = out / "tradeoff.json"
-    settings = {"iterations": iterations, "every": every}
-    if done.exists():
-        saved = json.loads(done.read_text())
-        if saved.get("settings") == settings:
-            return saved
-    source = agents.actor_default(tyre, layout)
-    config = GradConfig(iterations=iterations)
-    finetune_gradient(source, out, config, resume=(out / CHECKPOINT).exists(), log=lambda *_: None,
-                      snapshot_every=every)
     optimum = load_optimum(tyre, layout).manoeuvre_time
     cases = robustness_set()
-    kept_iteration = json.loads((out / "best" / "result.json").read_text())["iteration"]
 
     def point(driver: Any, iteration: int, kind: str) -> dict[str, Any]:
         nominal = rollout(UTurnEnv(tyre, layout), driver, seed=0)
@@ -79,11 +69,28 @@ def cell_rows(tyre: int, layout: str, runs: Path = RUNS, iterations: int = ITERA
             + f", robustness set {row['robust_finished']}/{row['robust_runs']}")
         return row
 
+    default = agents.model_folder(tyre, layout)
+    if agents.weights_file(default).name != "policy.pt":  # an adaptive default: no actor for the gradient to move
+        start = point(agents.load(tyre, layout), 0, "iterate")
+        return {"tyre": tyre, "layout": layout, "settings": None, "source": str(repo_relative(default)),
+                "driver": "adaptive", "points": [start, {**start, "kind": "kept"}]}
+    out = runs / cell_name(tyre, layout)
+    done = out / "tradeoff.json"
+    settings = {"iterations": iterations, "every": every}
+    if done.exists():
+        saved = json.loads(done.read_text())
+        if saved.get("settings") == settings:
+            return saved
+    source = agents.actor_default(tyre, layout)
+    config = GradConfig(iterations=iterations)
+    finetune_gradient(source, out, config, resume=(out / CHECKPOINT).exists(), log=lambda *_: None,
+                      snapshot_every=every)
+    kept_iteration = json.loads((out / "best" / "result.json").read_text())["iteration"]
     points = [point(load_snapshot(source, out / SNAPSHOTS / f"{k}.npy"), k, "iterate")
               for k in range(0, iterations + 1, every)]
     points.append(point(agents.SACDriver(out / "best"), int(kept_iteration), "kept"))
     result = {"tyre": tyre, "layout": layout, "settings": settings, "source": str(repo_relative(Path(source))),
-              "points": points}
+              "driver": "sac", "points": points}
     write_atomic(done, json.dumps(result, indent=1))
     return result
 
@@ -106,7 +113,7 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         by_iteration = {p["iteration"]: p for p in r["points"] if p["kind"] == "iterate"}
         kept = next(p for p in r["points"] if p["kind"] == "kept")
-        lines.append(f"| {r['tyre']}-{r['layout']} | "
+        lines.append(f"| {r['tyre']}-{r['layout']}{' (adaptive)' if r.get('driver') == 'adaptive' else ''} | "
                      + " | ".join(_entry(by_iteration[k]) if k in by_iteration else "-" for k in iterations)
                      + f" | {_entry(kept)} ({kept['iteration']}) |")
     def fast(p: dict[str, Any]) -> bool:
@@ -124,6 +131,11 @@ def to_markdown(rows: list[dict[str, Any]]) -> str:
               f"of those, with such a point that also finishes the whole robustness set: {len(both)}. Cells with a "
               f"later point nearer the optimum than iteration 0 that still finishes the whole set: {len(gained)}"
               + (f" ({', '.join(gained)})." if gained else ".")]
+    adaptive = [f"{r['tyre']}-{r['layout']}" for r in rows if r.get("driver") == "adaptive"]
+    if adaptive:
+        lines += ["", f"(adaptive): the cell's default is an adaptive driver (its actor also reads the estimated model "
+                  f"errors, `agents.adaptive`), which the nominal-time gradient does not move: iteration 0 only "
+                  f"({', '.join(adaptive)})."]
     return "\n".join(lines) + "\n"
 
 
@@ -140,14 +152,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("iterations", "every", "jobs"):
         if getattr(args, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(args, name)}")
-    import agents
     from agents.gradient import GradConfig
 
-    for t, lay in cells:
-        try:
-            agents.actor_default(t, lay)
-        except ValueError as err:
-            p.error(str(err))
     period = GradConfig().eval_every
     if args.iterations % args.every or args.every % period:
         p.error(f"--every must be a multiple of {period} (the evaluation period) and divide --iterations, got "

@@ -43,3 +43,34 @@ def test_the_path_starts_at_the_shipped_driver_and_is_not_redone(tmp_path):
     main(["--cells", NAME, "--iterations", "10", "--every", "10", "--runs", str(tmp_path), "--out", str(out)])
     rows = json.loads((out / "tradeoff.json").read_text())
     assert rows == sorted([other, json.loads(json.dumps(result))], key=lambda r: CELLS.index((r["tyre"], r["layout"])))
+
+
+def test_an_adaptive_default_is_its_shipped_driver_alone(tmp_path, monkeypatch):
+    """A cell whose default is an adaptive driver has no SAC actor for the gradient: its row is that driver at
+    iteration 0 (measured, marked adaptive), no gradient run. The driver here: the gravel-AWD SAC-stage actor with
+    zero weights on the model-error inputs and no estimator, which drives exactly as that actor; so its point is the
+    leaderboard's record of the shipped `sac` variant (results/leaderboard.json, written by another command)."""
+    import numpy as np
+
+    import agents
+    from agents.adaptive import AdaptiveDriver, actor_layers_of, extended_actor
+
+    actor = agents.SACDriver(model_folder(4, "awd", "sac"))
+    vector, theta = extended_actor(actor.policy.actor.state_dict())
+    models = tmp_path / "models"
+    AdaptiveDriver(actor_layers_of(vector, theta), None, 20).save(models / "sac-es" / "tyre4_awd", actor.config,
+                                                                  {"command": "test"})
+    monkeypatch.setattr(agents, "MODELS", models)
+    result = cell_rows(4, "awd", tmp_path / "runs", iterations=10, every=10, log=lambda *_: None)
+    assert not (tmp_path / "runs").exists()  # no gradient run
+    assert result["driver"] == "adaptive" and [(p["iteration"], p["kind"]) for p in result["points"]] == [
+        (0, "iterate"), (0, "kept")]
+    board = json.loads((ROOT / "results" / "leaderboard.json").read_text())
+    row = next(r for r in board["rows"] if (r["tyre"], r["layout"], r["driver"]) == (4, "awd", "sac"))
+    start = result["points"][0]
+    # the adaptive driver's actor runs in float64 (agents.adaptive), the SAC actor in torch float32
+    assert start["gap_pct"] == pytest.approx(row["gap_ocp_pct"], abs=1e-4)
+    assert start["robust_finished"] / start["robust_runs"] == pytest.approx(row["robust_finish_rate"])
+    text = to_markdown([result])
+    assert "| 4-awd (adaptive) |" in text and "iteration 0 only (4-awd)" in text
+    assert np.isfinite(start["gap_pct"])
