@@ -39,7 +39,7 @@ from uturn_env.files import write_atomic
 RUNS = Path("runs")
 SINGLES = f"*/seed*/{STATE}"  # the candidates of the runs (agents.pipeline.Selection), each a single run
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
-              "es_iterations", "command", "run", "candidates")
+              "es_iterations", "adapt", "command", "run", "candidates")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -102,15 +102,18 @@ def row_of(run_dir: Path) -> dict[str, Any]:
     return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
             "gap_pct": math.nan if gap is None else gap, "finished": finished,
             "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
-            "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta), "command": meta["command"],
+            "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta),
+            "adapt": "adapt" in meta.get("stages", {}), "command": meta["command"],
             "run": str(run_dir),
             "candidates": candidate_rows(run_dir, state)}
 
 
 def _budgets(rows: Sequence[dict[str, Any]]) -> str:
-    """The distinct ES budgets of ``rows``, e.g. ``4000`` or ``2500, 4000`` (``-`` where a run records none)."""
-    budgets = sorted({r.get("es_iterations") for r in rows}, key=lambda b: (b is None, b or 0))
-    return ", ".join("-" if b is None else str(b) for b in budgets)
+    """The distinct ES budgets of ``rows``, e.g. ``4000`` or ``2500, 4000`` (``-`` where a run records none; ``+
+    adapt`` after the budget of a run whose adapt stage followed)."""
+    budgets = sorted({(r.get("es_iterations"), bool(r.get("adapt"))) for r in rows},
+                     key=lambda b: (b[0] is None, b[0] or 0, b[1]))
+    return ", ".join(("-" if b is None else str(b)) + (" + adapt" if adapt else "") for b, adapt in budgets)
 
 
 def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]:
@@ -238,7 +241,8 @@ def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]
              "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
              "the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): worse than "
              "every finished run, never dropped. ES iterations: the ES budget the runs were made with (their "
-             "drivers' `meta.json`; today's default: `agents.finetune.ESConfig.iterations`).", "",
+             "drivers' `meta.json`; today's: the cell's recipe, `agents/recipes.toml`, by default "
+             "`agents.finetune.ESConfig.iterations`), + adapt where the adapt stage followed.", "",
              *_summary(rows), *_run_table(rows)]
     if singles:
         lines += ["", "## Single candidates over seeds", "",

@@ -158,7 +158,8 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "that follows the grip keeps about its nominal gap there). Envelope draw: runs finished of a fresh "
              "draw from the whole robustness envelope, none of them in the robustness set or the training "
              "(`results/envelope_draw.json`, `python -m eval.envelope_draw`). ES iterations: the run's ES budget "
-             "(today's default: `agents.finetune.ESConfig.iterations`).", "",
+             "(today's: the cell's recipe, `agents/recipes.toml`, by default `agents.finetune.ESConfig.iterations`), "
+             "+ adapt where the adapt stage followed (`agents.adaptive`: the driver is an adaptive one).", "",
              "| cell | made by | ES iterations | nominal gap [%] | CPU-min | random starts | robustness set | "
              "envelope draw | grip price [%] | gap on D x 0.95 / 1.05 [%] |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -167,7 +168,7 @@ def shipped(out: Path, results: Path | None = None) -> str:
         made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
-        iterations = es_budget(meta) or "-"
+        iterations = f"{es_budget(meta) or '-'}" + (" + adapt" if "adapt" in meta.get("stages", {}) else "")
         row = rows.get((tyre, layout))
         gap = row["gap_ocp_pct"] if row and row["termination"] == "finished" else None
         random = f"{round(20 * row['random_finish_rate'])}/20" if row else "-"

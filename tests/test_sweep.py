@@ -164,3 +164,11 @@ def test_without_an_address_the_sweep_starts_a_ray_instance_of_its_own(monkeypat
         with pytest.raises(Stop):
             sweep([(4, "awd")], [0], tmp_path, address=given)
         assert seen[-1] == expected
+
+
+def test_the_budget_column_says_where_the_adapt_stage_followed():
+    from eval.sweep import _budgets
+
+    rows = [{"es_iterations": 4000}, {"es_iterations": 3200, "adapt": True}, {"es_iterations": 4000, "adapt": False},
+            {"es_iterations": None}]
+    assert _budgets(rows) == "3200 + adapt, 4000, -"
