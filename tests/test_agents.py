@@ -277,8 +277,12 @@ def test_shipped_default_driver_is_what_the_one_command_made_and_is_robust(tyre,
     meta = _meta(tyre, layout)
     seed = meta["seed"]
     assert meta["command"] == f"python train.py --tyre {tyre} --layout {layout}" + (f" --seed {seed}" if seed else "")
-    # the stages of the kept candidate, and the other candidates' work up to the screen (agents.pipeline)
-    assert set(meta["stages"]) in ({"sac", "es"}, {"screen", "sac", "es"}) and meta["cpu_seconds"] <= 3600
+    # the stages of the kept candidate (the adapt stage where the cell's recipe appends it), and the other
+    # candidates' work up to the screen (agents.pipeline)
+    from agents.pipeline import recipe
+
+    stages = {"sac", "es", "adapt"} if recipe(tyre, layout, seed)[3] else {"sac", "es"}
+    assert set(meta["stages"]) in (stages, stages | {"screen"}) and meta["cpu_seconds"] <= 3600
     assert meta["cpu_seconds"] == pytest.approx(sum(s["cpu_seconds"] for s in meta["stages"].values()), abs=1.0)
     sac = _meta(tyre, layout, "sac")  # the SAC-stage actor of the same run ships beside it
     assert sac["command"] == meta["command"] and sac["git_commit"] == meta["git_commit"]
