@@ -91,7 +91,12 @@ class AdaptConfig:
     section). results/adaptation.md was made from the shipped drivers with 1500 and 500; its rows record their
     settings. ``rollout_trig`` is the population rollouts' sin, cos and atan, as ``ESConfig.rollout_trig`` (the
     privileged and student iterations and their hard-case mining; the estimator's runs and every evaluation use
-    the default env)."""
+    the default env). ``feature_noise`` > 0 makes the privileged stage's training runs (not its evaluations, the
+    estimator's runs or the student stage) see the car's features with errors, as the estimator's are: each run's
+    features off by a constant drawn from N(0, feature_noise) per feature and each step's by a further
+    N(0, feature_noise) draw (in the features' units, where +-1 is the test envelope's edge), so that the actor
+    does not lean on features more exact than an estimate (measured: in every envelope-draw run that the dirt- and
+    gravel-RWD adaptive drivers left the road in, their actors told the true car finished)."""
 
     privileged_iterations: int = 1600
     student_iterations: int = 400
@@ -111,12 +116,18 @@ class AdaptConfig:
     eval_every: int = 10
     seed: int = 0
     rollout_trig: str = DEFAULT_TRIG
+    feature_noise: float = 0.0
 
     def check(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type == "str":
                 continue  # rollout_trig: checked by ESConfig (self.es() below)
+            if f.name == "feature_noise":
+                if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
+                                                   and value >= 0):
+                    raise ValueError(f"feature_noise must be a number >= 0, got {value!r}")
+                continue
             if f.type == "int":
                 low = 0 if f.name in ("privileged_iterations", "student_iterations", "seed") else 1
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -234,11 +245,14 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
                      options: dict[str, Any] | None, obs_noise: float, noise_seed: int, features: np.ndarray,
                      estimator: Layers | None,
                      history: int, nearest_out: np.ndarray | None = None,
-                     record: Layers | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     record: Layers | None = None, feature_noise: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """:func:`agents.finetune.population_costs` (costs and finished, (P, K)) for actors on (observation,
     features): the car's true ``features`` or, with ``estimator``, its estimate from each car's own history.
     ``nearest_out`` (P, K), if given, receives each run's smallest axle distance to a road edge before its end;
-    ``record``, if given, gets (history windows, true features) of the running cars at every step (float32)."""
+    ``record``, if given, gets (history windows, true features) of the running cars at every step (float32).
+    ``feature_noise`` (given features only): the actors see them off by a per-run and a per-step Gaussian error of
+    that standard deviation each (:class:`AdaptConfig`), the same errors for every candidate on a start (as the
+    starts are); ``record`` keeps the true ones."""
     p, k = candidates, len(seeds)
     n = p * k
     obs, _ = vec.reset(seed=[s for _ in range(p) for s in seeds], options=options)
@@ -247,6 +261,8 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
     past = History(n, history)
     cost, finished, active = np.zeros(n), np.zeros(n, dtype=bool), np.ones(n, dtype=bool)
     given = np.broadcast_to(features, (n, N_FEATURES))
+    blur = np.random.default_rng([noise_seed, 13]) if feature_noise and estimator is None else None
+    offset = np.tile(blur.normal(0.0, feature_noise, (k, N_FEATURES)), (p, 1)) if blur is not None else None
     nearest = np.full(n, np.inf)
     while active.any():
         seen = obs.astype(np.float64)
@@ -257,6 +273,8 @@ def population_costs(vec: UTurnVectorEnv, thetas_layers: BatchedActor, candidate
             if record is not None:
                 record.append((window[active].astype(np.float32), given[active].astype(np.float32)))
         f = mlp(estimator, window, False) if estimator is not None else given
+        if blur is not None:
+            f = f + offset + np.tile(blur.normal(0.0, feature_noise, (k, N_FEATURES)), (p, 1))
         act = thetas_layers(np.concatenate([seen, f], 1).reshape(p, k, -1)).reshape(n, -1)
         if track:
             past.acted(act)
@@ -317,7 +335,8 @@ class Runner:
                 self.envelope.start_options() if perturbed else None,
                 self.envelope.obs_noise if perturbed else 0.0, starts[index[0]][1],
                 model_features(self.pool[model]) if perturbed else np.zeros(N_FEATURES), estimator,
-                self.adapt.history, edge if nearest is not None else None)
+                self.adapt.history, edge if nearest is not None else None,
+                feature_noise=self.adapt.feature_noise if estimator is None else 0.0)
             if nearest is not None:
                 nearest[:, index] = edge
             self.env_steps += int(vec.steps.sum())

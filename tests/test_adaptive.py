@@ -163,6 +163,7 @@ def test_paused_and_resumed_stage_is_one_run(source, tmp_path):
 @pytest.mark.parametrize("field, value, words", [
     ("population", 5, "population must be even"), ("history", 0, "history must be an integer >= 1"),
     ("sigma", 0.0, "sigma must be a number > 0"), ("rounds", 1.5, "rounds must be an integer"),
+    ("feature_noise", -0.1, "feature_noise must be a number >= 0"), ("feature_noise", float("nan"), "feature_noise"),
 ])
 def test_bad_settings_are_named(field, value, words):
     with pytest.raises(ValueError, match=words):
@@ -202,3 +203,59 @@ def test_rollout_trig_reaches_the_training_rollouts_only(source):
     assert np.allclose(cost_l, cost_v, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="rollout_trig must be one of"):
         AdaptConfig(rollout_trig="fast").check()
+
+
+class _Recording:
+    """A batched actor that keeps the features it is shown at every step (the inputs' last columns)."""
+
+    def __init__(self, actor):
+        self.actor, self.shown = actor, []
+
+    def __call__(self, x):
+        self.shown.append(np.array(x[..., -N_FEATURES:]))
+        return self.actor(x)
+
+
+def test_feature_noise_is_a_run_offset_and_a_step_error_shared_by_the_candidates(source):
+    # the privileged actors see features = true + e_run + e_step, both N(0, sigma) per feature; the same errors for
+    # every candidate on a start (ES compares the candidates on the same runs); with an estimator nothing changes
+    driver, vector, theta = source
+    flat = _perturbed(vector, theta)
+    kwargs = {**driver.config.env_kwargs(), **CAR.env_kwargs(CELL[0])}
+    seeds, sigma, truth = list(range(100, 140)), 0.2, model_features(CAR)
+
+    def shown(noise, estimator=None):
+        actor = _Recording(BatchedActor(vector.split(np.stack([flat, theta]))))
+        costs, finished = population_costs(UTurnVectorEnv(2 * len(seeds), **kwargs), actor, 2, seeds,
+                                           ENVELOPE.start_options(), 0.0, 7, truth, estimator, 20,
+                                           feature_noise=noise)
+        return np.array(actor.shown), costs, finished  # shown: (steps, candidates, starts, features)
+
+    exact, costs0, finished0 = shown(0.0)
+    np.testing.assert_array_equal(exact, np.broadcast_to(truth, exact.shape))
+    blurred, costs, _ = shown(sigma)
+    np.testing.assert_array_equal(blurred[:, 0], blurred[:, 1])
+    error = blurred[:, 0] - truth  # (steps, starts, features)
+    run_mean = error.mean(axis=0)
+    assert 0.75 * sigma < run_mean.std() < 1.3 * sigma  # 120 run offsets (plus sigma / sqrt(steps) of the steps')
+    assert 0.95 * sigma < (error - run_mean).std() < 1.05 * sigma  # the step errors about each run's offset
+    assert not np.array_equal(costs, costs0)
+    estimator = _estimator(np.random.default_rng(5))
+    _, with_noise, finished_noise = shown(sigma, estimator)
+    _, without, finished_without = shown(0.0, estimator)
+    np.testing.assert_array_equal(with_noise, without)
+    np.testing.assert_array_equal(finished_noise, finished_without)
+
+
+def test_feature_noise_reaches_the_privileged_training_rollouts_only(source):
+    driver, vector, theta = source
+    flat = _perturbed(vector, theta)
+    starts = [(-1, 0), (0, 11), (1, 12)]
+    estimator = _estimator(np.random.default_rng(5))
+    runs = {}
+    for noise in (0.0, 0.3):
+        runner = Runner(driver.config, AdaptConfig(validation=1, model_pool=2, feature_noise=noise))
+        runs[noise] = (runner.rollouts(vector, flat[None], starts, None),
+                       runner.rollouts(vector, flat[None], starts, estimator))
+    assert not np.array_equal(runs[0.0][0][0], runs[0.3][0][0])  # privileged: the costs move
+    np.testing.assert_array_equal(runs[0.0][1][0], runs[0.3][1][0])  # student: the estimate is what it sees
