@@ -147,6 +147,11 @@ class AdaptConfig:
         return es
 
 
+#: Options added to AdaptConfig after runs began to save their settings (``adaptive.json``, a driver's meta.json):
+#: the value that reproduces a run saved before the option existed (as ``agents.finetune.LATER_OPTIONS``).
+LATER_OPTIONS: dict[str, Any] = {"feature_noise": 0.0}
+
+
 # ---------------------------------------------------------------------------------------------- networks (numpy)
 def mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray, squash: bool) -> np.ndarray:
     """ReLU MLP on rows of ``x``: layers [(weight (out, in), bias (out,))]; tanh on the output with ``squash``."""
@@ -605,7 +610,7 @@ def adapt(source: str | Path, out: str | Path, config: AdaptConfig | None = None
         if not settings_file.exists():
             raise FileNotFoundError(f"--resume: no adaptive.json in {out}; start without --resume")
         saved = json.loads(settings_file.read_text())
-        source, config = saved["source"], AdaptConfig(**saved["settings"])
+        source, config = saved["source"], AdaptConfig(**{**LATER_OPTIONS, **saved["settings"]})
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or another --out")
     adapt_config = config or AdaptConfig()

@@ -303,6 +303,7 @@ MADE_BEFORE_THE_SETTINGS_RECORD = "made before meta.json recorded the run's sett
 
 @pytest.mark.parametrize("tyre,layout", MADE_BY_COMMAND)
 def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
+    from agents.adaptive import LATER_OPTIONS as ADAPT_LATER_OPTIONS
     from agents.finetune import EARLIER_DEFAULTS, LATER_OPTIONS
     from agents.pipeline import recipe
 
@@ -316,7 +317,9 @@ def test_shipped_default_driver_was_made_with_todays_settings(tyre, layout):
     assert meta["settings"]["sac"] == json.loads(json.dumps(asdict(sac)))
     # the adapt stage where the recipe appends it, with its settings; none where it does not
     assert ("adapt" in meta["stages"]) == adapts
-    assert meta["settings"].get("adapt") == (json.loads(json.dumps(asdict(adapt))) if adapts else None)
+    recorded_adapt = ({**ADAPT_LATER_OPTIONS, **meta["settings"]["adapt"]} if "adapt" in meta["settings"]
+                      else None)  # an adapt option added since the record: its earlier value
+    assert recorded_adapt == (json.loads(json.dumps(asdict(adapt))) if adapts else None)
     assert recorded.keys() == today.keys()
     changed = sorted(k for k in today if recorded[k] != today[k])
     # the only differences allowed: options added or whose default changed after the record, at their earlier value
@@ -340,9 +343,13 @@ def test_policy_driver_gives_the_bits_of_sb3_predict():
         def predict(self, obs, deterministic=False):
             return self.policy.predict(obs, deterministic=deterministic)
 
+    from agents.pipeline import recipe
+
+    # a cell whose default driver is an SB3 actor (its recipe appends no adapt stage: adaptive drivers have none)
+    tyre, layout = next((t, lay) for t, lay in CELLS if not recipe(t, lay, 0)[3])
     rng = np.random.default_rng(5)
     for variant in ("sac", "sac-es"):
-        policy = agents.load(2, "rwd", variant=variant).policy
+        policy = agents.load(tyre, layout, variant=variant).policy
         for drive in (PolicyDriver(policy), PolicyDriver(Model(policy))):
             assert drive._sac is policy  # the lean path, not predict
             for obs in rng.normal(0.0, 2.0, (300, 27)).astype(np.float32):
