@@ -26,7 +26,7 @@ TINY_ADAPT = ["--adapt", "--adapt-privileged-iterations", "2", "--adapt-student-
               "--adapt-validation", "2", "--adapt-collect-models", "2", "--adapt-collect-starts", "2",
               "--adapt-rounds", "1", "--adapt-epochs", "1", "--adapt-population", "4", "--adapt-starts", "3",
               "--adapt-model-pool", "2", "--adapt-hidden", "8"]
-TINY_ES_PLAIN = list(TINY_ES)  # the default pipeline: SAC, then ES (its kept actor the driver)
+TINY_ES_PLAIN = [*TINY_ES, "--no-adapt"]  # SAC, then ES (its kept actor the driver), whatever the cell's recipe appends
 TINY_ES += TINY_ADAPT  # the whole-pipeline runs of these tests but the candidates' end with a tiny adapt stage
 ONE = ["--candidates", "1"]  # one candidate: the tests of the stages themselves
 TINY_SCREEN = ["--screen-iterations", "1", "--screen-window", "1"]  # two candidates, screened after 1 ES iteration
