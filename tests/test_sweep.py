@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCREEN = "--screen-iterations 1 --screen-window 1"  # each run: two candidates, screened after one ES iteration
 TINY = ("--timesteps 300 --max-timesteps 300 --learning-starts 100 --eval-freq 300 --checkpoint-freq 300 "
         "--eval-starts 1 --es-iterations 2 --es-eval-every 1 --es-eval-starts 1 --es-model-pool 1 --es-population 2 "
-        f"--es-starts 2 --es-decay-iterations 0 {SCREEN}")  # no step decay: the test gives the runs a larger budget
+        f"--es-starts 2 --es-decay-iterations 0 --no-adapt {SCREEN}")  # no step decay: the test gives the runs a larger
+# budget; --no-adapt: SAC, then ES, whatever the cell's recipe appends
 
 
 def sweep(tmp_path, *extra, train_args=TINY):
