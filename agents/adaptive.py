@@ -123,18 +123,14 @@ class AdaptConfig:
             value = getattr(self, f.name)
             if f.type == "str":
                 continue  # rollout_trig: checked by ESConfig (self.es() below)
-            if f.name == "feature_noise":
-                if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
-                                                   and value >= 0):
-                    raise ValueError(f"feature_noise must be a number >= 0, got {value!r}")
-                continue
             if f.type == "int":
                 low = 0 if f.name in ("privileged_iterations", "student_iterations", "seed") else 1
                 if isinstance(value, bool) or not isinstance(value, int) or value < low:
                     raise ValueError(f"{f.name} must be an integer >= {low}, got {value!r}")
             elif isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
-                                                 and value > 0):
-                raise ValueError(f"{f.name} must be a number > 0, got {value!r}")
+                                                 and (value >= 0 if f.name in ZERO_ALLOWED else value > 0)):
+                raise ValueError(f"{f.name} must be a number {'>= 0' if f.name in ZERO_ALLOWED else '> 0'}, "
+                                 f"got {value!r}")
         if self.population % 2:
             raise ValueError(f"population must be even (antithetic pairs), got {self.population}")
         self.es()
@@ -145,6 +141,9 @@ class AdaptConfig:
                       model_pool=self.model_pool, seed=self.seed, rollout_trig=self.rollout_trig)
         es.check()
         return es
+
+
+ZERO_ALLOWED = ("feature_noise",)  # the number settings that may be 0 (off); the others must be > 0
 
 
 #: Options added to AdaptConfig after runs began to save their settings (``adaptive.json``, a driver's meta.json):
