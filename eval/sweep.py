@@ -13,9 +13,17 @@ Every node of a cluster needs the package installed (``pip install ".[train,swee
 shared path.
 
 Per finished run: the nominal gap to the optimum, whether the nominal run finished, the finish rate on the
-robustness set (:func:`uturn_env.robustness.robustness_set`), CPU and wall seconds. Writes ``<out>/seeds.json``
-(one row per run) and ``<out>/seeds.md``: per cell the median, min/max and a 95 % bootstrap CI of the median gap,
-and across cells the interquartile mean (IQM) of the gaps with its 95 % stratified bootstrap CI (rliable).
+robustness set (:func:`uturn_env.robustness.robustness_set`), CPU and wall seconds, the run's settings. Writes
+``<out>/seeds.json`` (one row per run), ``<out>/seeds_candidates.json`` (the single runs inside them) and
+``<out>/seeds.md``: per cell the median, min/max and a 95 % bootstrap CI of the median gap, and across cells the
+interquartile mean (IQM) of the gaps with its 95 % stratified bootstrap CI (rliable).
+
+The two json files are the table's store: the rows already there are kept for every (cell, seed) that has no
+finished run folder under ``--runs`` (a run made on another machine, or one whose folder is gone), and a run folder's
+row replaces the stored row of its cell and seed (``--no-carry``: the runs folder only). So a seed table grows over
+sweeps on machines that do not share a runs folder. The table's main part holds the rows at today's recipe of their
+cell (:func:`at_todays_recipe`: the run needs no flag today, ``agents.pipeline.config_flags``); the others go to its
+"Earlier recipes" part, with the ES budget they were made with.
 """
 
 from __future__ import annotations
@@ -39,7 +47,8 @@ from uturn_env.files import write_atomic
 RUNS = Path("runs")
 SINGLES = f"*/seed*/{STATE}"  # the candidates of the runs (agents.pipeline.Selection), each a single run
 ROW_FIELDS = ("tyre", "layout", "seed", "gap_pct", "finished", "robust_finish_rate", "cpu_seconds", "wall_seconds",
-              "es_iterations", "adapt", "command", "run", "candidates")
+              "es_iterations", "adapt", "command", "run", "candidates", "settings")
+TABLES = ("seeds.json", "seeds_candidates.json")  # the runs' rows and their single candidates' rows (the store)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -105,7 +114,7 @@ def row_of(run_dir: Path) -> dict[str, Any]:
             "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta),
             "adapt": "adapt" in meta.get("stages", {}), "command": meta["command"],
             "run": str(run_dir),
-            "candidates": candidate_rows(run_dir, state)}
+            "candidates": candidate_rows(run_dir, state), "settings": meta.get("settings")}
 
 
 def _budgets(rows: Sequence[dict[str, Any]]) -> str:
@@ -178,6 +187,47 @@ def collect(runs: Path, cells: Sequence[tuple[int, str]] | None = None,
     return sorted(rows, key=lambda r: (r["tyre"], r["layout"], r["seed"]))
 
 
+def stored(out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The rows and the single-candidate rows that ``out`` already holds (:data:`TABLES`; none where absent)."""
+    found = []
+    for name in TABLES:
+        path = Path(out) / name
+        found.append(json.loads(path.read_text()) if path.exists() else [])
+    return found[0], found[1]
+
+
+def carry(rows: Sequence[dict[str, Any]], kept: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``rows`` (from run folders) and every row of ``kept`` (a stored table) whose cell and seed ``rows`` do not
+    have, sorted by cell and seed: a run folder's row replaces the stored one of its cell and seed."""
+    key = lambda r: (int(r["tyre"]), str(r["layout"]), int(r["seed"]))  # noqa: E731
+    have = {key(r) for r in rows}
+    return sorted([*rows, *(r for r in kept if key(r) not in have)], key=key)
+
+
+def at_todays_recipe(row: dict[str, Any]) -> bool:
+    """Whether ``row``'s run is what its cell's command trains today: its recorded settings need no flag against
+    today's recipe (``agents.pipeline.config_flags``; options added since take the values that reproduce earlier
+    runs, ``LATER_OPTIONS``). A row stored before runs recorded their settings is matched on what it records, the
+    ES budget and whether the adapt stage followed."""
+    from agents.adaptive import LATER_OPTIONS as ADAPT_LATER
+    from agents.adaptive import AdaptConfig
+    from agents.config import TrainConfig
+    from agents.finetune import LATER_OPTIONS as ES_LATER
+    from agents.finetune import ESConfig
+    from agents.pipeline import config_flags, recipe
+
+    settings = row.get("settings")
+    if not settings:
+        _, es, _, adapts = recipe(int(row["tyre"]), str(row["layout"]), int(row["seed"]))
+        return row.get("es_iterations") == es.iterations and bool(row.get("adapt")) == adapts
+    try:
+        adapt = AdaptConfig(**{**ADAPT_LATER, **settings["adapt"]}) if settings.get("adapt") else None
+        flags = config_flags(TrainConfig(**settings["sac"]), ESConfig(**{**ES_LATER, **settings["es"]}), adapt)
+    except (TypeError, KeyError, ValueError):  # a setting today's code no longer has, or one it rejects
+        return False
+    return flags == ""
+
+
 def bootstrap_ci(values: Sequence[float], statistic: Any = np.median, reps: int = 10000,
                  seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap 95 % CI of ``statistic`` over ``values``."""
@@ -233,26 +283,47 @@ def iqm_with_ci(rows: Sequence[dict[str, Any]], reps: int = 2000,
     return float(point["gap"][0]), low, high
 
 
-def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]] = ()) -> str:
+def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]] = (),
+                today_s: Any = None) -> str:
+    """The seed table; ``today_s(row)`` tells the rows of today's recipes from the others (default
+    :func:`at_todays_recipe`)."""
+    today_s = today_s or at_todays_recipe
+    other = [r for r in rows if not today_s(r)]
+    other_singles = [r for r in singles if not today_s(r)]
     lines = ["# Seeds: the training pipeline over seeds", "",
              "Written by `python -m eval.sweep` from every finished pipeline run of the cells and seeds asked for "
-             "(each made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray task of the "
-             "sweep or run directly). Gap = nominal manoeuvre time against the cell's OCP optimum; robustness = "
-             "finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile bootstrap of "
-             "the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): worse than "
-             "every finished run, never dropped. ES iterations: the ES budget the runs were made with (their "
-             "drivers' `meta.json`; today's: the cell's recipe, `agents/recipes.toml`, by default "
-             "`agents.finetune.ESConfig.iterations`), + adapt where the adapt stage followed.", "",
-             *_summary(rows), *_run_table(rows)]
-    if singles:
-        lines += ["", "## Single candidates over seeds", "",
-                  "The candidates inside those runs that ran to the end (the kept ones, and others run to the end on "
-                  "their own before the screen was the default), each a single run: `python train.py --tyre T "
-                  "--layout L --seed k --candidates 1`. The spread the screen picks from.", "", *_summary(singles)]
+             "and the rows it had stored before (`seeds.json`: a (cell, seed) without a run folder keeps its stored "
+             "row). Each run was made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray "
+             "task of the sweep or run directly. Gap = nominal manoeuvre time against the cell's OCP optimum; "
+             "robustness = finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile "
+             "bootstrap of the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): "
+             "worse than every finished run, never dropped. ES iterations: the ES budget the runs were made with "
+             "(their drivers' `meta.json`), + adapt where the adapt stage followed. This part holds the runs of "
+             "today's recipe of their cell (`agents/recipes.toml`: the runs need no flag today); the others are "
+             "under Other recipes.", "",
+             *_part([r for r in rows if today_s(r)], [r for r in singles if today_s(r)], iqm=True)]
+    if other or other_singles:
+        lines += ["", "## Other recipes", "",
+                  "Runs whose settings are not today's recipe of their cell: made before the recipe or a default "
+                  "changed, or with options of their own (`--train-args`). The ES-iterations column and the settings "
+                  "in `seeds.json`, where the run recorded them, say which; no IQM across cells: their recipes "
+                  "differ.", "", *_part(other, other_singles, iqm=False)]
     return "\n".join(lines) + "\n"
 
 
-def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
+def _part(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]], iqm: bool) -> list[str]:
+    """The summary and run tables of ``rows`` and the summary of the single candidates ``singles``."""
+    lines = [*_summary(rows, iqm), *_run_table(rows)]
+    if singles:
+        lines += ["", "### Single candidates over seeds", "",
+                  "The candidates inside those runs that ran to the end (the kept ones, and others run to the end on "
+                  "their own before the screen was the default), each a single run: `python train.py --tyre T "
+                  "--layout L --seed k --candidates 1`. The spread the screen picks from.", "",
+                  *_summary(singles, iqm)]
+    return lines
+
+
+def _summary(rows: Sequence[dict[str, Any]], iqm: bool = True) -> list[str]:
     lines = ["| cell | seeds | ES iterations | median gap [%] | min / max [%] | 95 % CI [%] | robustness set "
              "| CPU-min (median) |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -266,6 +337,8 @@ def _summary(rows: Sequence[dict[str, Any]]) -> list[str]:
         lo, hi = bootstrap_ci(gaps)
         lines.append(f"| {tyre}-{layout} | {seeds} | {_budgets(mine)} | {_gap(float(np.median(gaps)))} | "
                      f"{_gap(min(gaps))} / {_gap(max(gaps))} | [{_gap(lo)}, {_gap(hi)}] | {robust} | {cpu} |")
+    if not iqm:
+        return lines
     counts = {cell: sum((r["tyre"], r["layout"]) == cell for r in rows) for cell in cells}
     lines += _iqm_line("Across cells", rows)
     most = max(counts.values(), default=0)
@@ -329,8 +402,9 @@ def _gap(value: float) -> str:
 
 def write_tables(rows: Sequence[dict[str, Any]], out: Path, singles: Sequence[dict[str, Any]] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "seeds.json", json.dumps([{k: r[k] for k in ROW_FIELDS} for r in rows], indent=2,
-                                                default=float))
+    for name, table in zip(TABLES, (rows, singles)):
+        write_atomic(out / name, json.dumps([{k: r.get(k) for k in ROW_FIELDS} for r in table], indent=2,
+                                            default=float))
     write_atomic(out / "seeds.md", to_markdown(rows, singles))
 
 
@@ -344,6 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=RESULTS, help="where seeds.{md,json} go (default results/)")
     p.add_argument("--train-args", default="", help="extra train.py options for every run, quoted")
     p.add_argument("--report-only", action="store_true", help="no training: tables from the finished runs")
+    p.add_argument("--no-carry", action="store_true",
+                   help="the tables from the runs folder only, not also the rows stored in --out before")
     return p
 
 
@@ -359,6 +435,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sweep(cells, seeds, args.runs, args.address, shlex.split(args.train_args))
     rows = [r for r in collect(args.runs, cells) if r["seed"] in seeds]
     singles = collect(args.runs, cells, SINGLES)
+    if not args.no_carry:
+        kept_rows, kept_singles = stored(args.out)
+        rows, singles = carry(rows, kept_rows), carry(singles, kept_singles)
     write_tables(rows, args.out, singles)
     print(to_markdown(rows, singles))
     return 0

@@ -5,6 +5,7 @@ import math
 import shlex
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ import pytest
 from agents.cli import parse
 from agents.pipeline import kept_folder, run_name
 from eval.envelope_draw import weights_digest
-from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds, to_markdown
+from eval.sweep import bootstrap_ci, iqm_with_ci, parse_seeds
+from eval.sweep import to_markdown as to_table
 
 ROOT = Path(__file__).resolve().parents[1]
 SCREEN = "--screen-iterations 1 --screen-window 1"  # each run: two candidates, screened after one ES iteration
@@ -73,7 +75,7 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     assert sorted(r["seed"] for r in singles) == sorted(meta_seed(r) for r in rows)
     assert all(" --candidates 1 " in r["command"] for r in singles)
     seeds_text = ", ".join(str(s) for s in sorted(r["seed"] for r in singles))
-    assert "## Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
+    assert "### Single candidates over seeds" in table and f"| 2-fwd | {seeds_text} |" in table
     # a larger ES budget (as a changed default would give): the finished runs go on to it and their rows,
     # robustness set included, are measured on the driver they keep then
     larger = sweep(tmp_path, train_args=TINY.replace("--es-iterations 2", "--es-iterations 4"))
@@ -100,6 +102,7 @@ def test_seed_parsing():
 
 
 def test_bootstrap_and_iqm_against_closed_forms():
+    to_markdown = partial(to_table, today_s=lambda row: True)  # the statistics of one recipe's rows
     assert bootstrap_ci([2.0, 2.0, 2.0]) == (2.0, 2.0)  # no spread, no interval
     lo, hi = bootstrap_ci([1.0, 2.0, 3.0, 4.0, 5.0])
     assert 1.0 <= lo <= 3.0 <= hi <= 5.0
@@ -173,3 +176,62 @@ def test_the_budget_column_says_where_the_adapt_stage_followed():
     rows = [{"es_iterations": 4000}, {"es_iterations": 3200, "adapt": True}, {"es_iterations": 4000, "adapt": False},
             {"es_iterations": None}]
     assert _budgets(rows) == "3200 + adapt, 4000, -"
+
+
+def _stored_row(tyre, layout, seed, gap, **extra):
+    return {"tyre": tyre, "layout": layout, "seed": seed, "gap_pct": gap, "finished": True, "robust_finish_rate": 1.0,
+            "cpu_seconds": 60.0 * (40 + seed), "wall_seconds": 3000.0, "es_iterations": 4000, "adapt": False,
+            "command": "python train.py", "run": f"runs/x{seed}", "candidates": [], **extra}
+
+
+def test_stored_rows_are_carried_and_a_run_folder_replaces_its_cell_and_seed():
+    from eval.sweep import carry
+
+    stored = [_stored_row(4, "awd", 0, 1.0), _stored_row(4, "awd", 1, 2.0), _stored_row(3, "fwd", 0, 3.0)]
+    fresh = [_stored_row(4, "awd", 1, 9.0), _stored_row(1, "rwd", 2, 4.0)]
+    rows = carry(fresh, stored)
+    assert [(r["tyre"], r["layout"], r["seed"], r["gap_pct"]) for r in rows] == [
+        (1, "rwd", 2, 4.0), (3, "fwd", 0, 3.0), (4, "awd", 0, 1.0), (4, "awd", 1, 9.0)]
+
+
+def test_report_keeps_the_stored_rows_of_runs_not_here(tmp_path):
+    """A fresh machine without the runs folder: --report-only rewrites the table from the stored rows, and
+    --no-carry from the (empty) runs folder only."""
+    pytest.importorskip("rliable")
+    from eval.sweep import main
+
+    out = tmp_path / "results"
+    out.mkdir()
+    rows = [_stored_row(4, "awd", s, g) for s, g in ((0, 1.5), (1, 2.5), (2, 3.5))]
+    (out / "seeds.json").write_text(json.dumps(rows))
+    assert main(["--report-only", "--runs", str(tmp_path / "none"), "--out", str(out)]) == 0
+    assert [r["gap_pct"] for r in json.loads((out / "seeds.json").read_text())] == [1.5, 2.5, 3.5]
+    assert "| 4-awd | 0, 1, 2 | 4000 | +2.50 | +1.50 / +3.50 |" in (out / "seeds.md").read_text()
+    assert main(["--report-only", "--no-carry", "--runs", str(tmp_path / "none"), "--out", str(out)]) == 0
+    assert json.loads((out / "seeds.json").read_text()) == []
+
+
+def test_today_s_recipe_is_told_from_the_recorded_settings():
+    """A shipped default's settings are today's recipe of its cell (the command it records is the cell's, no flag);
+    one setting changed, or the recipe's adapt stage missing, is an earlier recipe; a row without settings is
+    matched on its ES budget and adapt stage (gravel AWD's recipe: 4000 ES iterations, no adapt stage; wet RWD's:
+    3200 + adapt, agents/recipes.toml)."""
+    import copy
+
+    from eval.sweep import at_todays_recipe
+
+    models = ROOT / "agents" / "models" / "sac-es"
+    for cell, tyre, layout in (("tyre4_awd", 4, "awd"), ("tyre2_rwd", 2, "rwd")):
+        meta = json.loads((models / cell / "meta.json").read_text())
+        assert meta["command"] == f"python train.py --tyre {tyre} --layout {layout}"
+        row = _stored_row(tyre, layout, 0, 2.0, settings=meta["settings"])
+        assert at_todays_recipe(row)
+        changed = copy.deepcopy(row)
+        changed["settings"]["es"]["sigma"] *= 2
+        assert not at_todays_recipe(changed)
+    no_adapt = copy.deepcopy(row)
+    no_adapt["settings"]["adapt"] = None
+    assert not at_todays_recipe(no_adapt)
+    assert at_todays_recipe(_stored_row(4, "awd", 1, 2.0))
+    assert not at_todays_recipe(_stored_row(2, "rwd", 1, 2.0))
+    assert at_todays_recipe(_stored_row(2, "rwd", 1, 2.0, es_iterations=3200, adapt=True))
