@@ -18,9 +18,10 @@ robustness set (:func:`uturn_env.robustness.robustness_set`), CPU and wall secon
 ``<out>/seeds.md``: per cell the median, min/max and a 95 % bootstrap CI of the median gap, and across cells the
 interquartile mean (IQM) of the gaps with its 95 % stratified bootstrap CI (rliable).
 
-The two json files are the table's store: the rows already there are kept for every (cell, seed) that has no
-finished run folder under ``--runs`` (a run made on another machine, or one whose folder is gone), and a run folder's
-row replaces the stored row of its cell and seed (``--no-carry``: the runs folder only). So a seed table grows over
+The two json files are the table's store: the rows already there are kept unless a finished run folder under
+``--runs`` (or a driver folder given with ``--drivers``) has a row of the same cell, seed, command and budget, which
+replaces it (:func:`carry`; ``--no-carry``: the runs folder only). So a run made on another machine, or one whose
+folder is gone, keeps its row. So a seed table grows over
 sweeps on machines that do not share a runs folder. The table's main part holds the rows at today's recipe of their
 cell (:func:`at_todays_recipe`: the run needs no flag today, ``agents.pipeline.config_flags``); the others go to its
 "Earlier recipes" part, with the ES budget they were made with.
@@ -90,31 +91,56 @@ def run_one(tyre: int, layout: str, seed: int, runs: str, train_args: Sequence[s
 
 def row_of(run_dir: Path) -> dict[str, Any]:
     """The seed-table row of a finished run folder (robustness set evaluated once, then cached)."""
-    from agents import load_folder
-    from uturn_env.robustness import robustness_set
-
     state = json.loads((run_dir / STATE).read_text())
-    meta = state["driver"]
     # a run of candidates drives its kept candidate's weights: one cache for both rows (run and single)
     cached = kept_folder(run_dir, state) / "robustness.json"
     weights = weights_digest(run_dir / DRIVER)  # a run resumed to a larger budget can keep another actor
     robust = json.loads(cached.read_text()) if cached.exists() else {}
     if robust.get("weights") != weights:
-        from eval.leaderboard import robustness_runs
-
-        driver = load_folder(run_dir / DRIVER)
-        episodes = robustness_runs(driver, int(state["tyre"]), str(state["layout"]), robustness_set())
-        robust = {"finished": sum(e.finished for e in episodes), "runs": len(episodes), "weights": weights}
+        robust = {**_robustness(run_dir / DRIVER, int(state["tyre"]), str(state["layout"])), "weights": weights}
         write_atomic(cached, json.dumps(robust))
+    return _row(state["driver"], int(state["tyre"]), str(state["layout"]), int(state["seed"]), robust, run_dir,
+                candidate_rows(run_dir, state))
+
+
+def row_of_driver(folder: Path) -> dict[str, Any]:
+    """The seed-table row of a driver folder a pipeline run wrote (``<run>/driver``, or a shipped copy of it,
+    ``agents/models/sac-es/<cell>``): its ``meta.json`` holds the run's result, settings, CPU time and candidates;
+    the robustness set is driven here. ValueError for a folder no from-scratch pipeline run wrote."""
+    meta_file = Path(folder) / "meta.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    sac = (meta.get("settings") or {}).get("sac")
+    if not meta.get("from_scratch") or not meta.get("command") or not sac or "seed" not in meta:
+        raise ValueError(f"{folder}: not the driver of a from-scratch pipeline run (its meta.json records no "
+                         "command, run seed and settings)")
+    tyre, layout = int(sac["tyre"]), str(sac["layout"])
+    candidates = [{"seed": c["seed"], "screen_time": c["time"], "kept": name == meta.get("kept"),
+                   "gap_pct": nominal_gap(meta) if name == meta.get("kept") else None,
+                   "ran_to_end": name == meta.get("kept")} for name, c in (meta.get("candidates") or {}).items()]
+    return _row(meta, tyre, layout, int(meta["seed"]), _robustness(Path(folder), tyre, layout), Path(folder),
+                candidates)
+
+
+def _robustness(driver_folder: Path, tyre: int, layout: str) -> dict[str, int]:
+    """Runs finished of the robustness set (:func:`uturn_env.robustness.robustness_set`) by the driver of a folder."""
+    from agents import load_folder
+    from eval.leaderboard import robustness_runs
+    from uturn_env.robustness import robustness_set
+
+    episodes = robustness_runs(load_folder(driver_folder), tyre, layout, robustness_set())
+    return {"finished": sum(e.finished for e in episodes), "runs": len(episodes)}
+
+
+def _row(meta: dict[str, Any], tyre: int, layout: str, seed: int, robust: dict[str, Any], where: Path,
+         candidates: list[dict[str, Any]]) -> dict[str, Any]:
     gap = nominal_gap(meta)
     finished = meta["result"].get("termination") == "finished"
-    return {"tyre": int(state["tyre"]), "layout": str(state["layout"]), "seed": int(state["seed"]),
+    return {"tyre": tyre, "layout": layout, "seed": seed,
             "gap_pct": math.nan if gap is None else gap, "finished": finished,
             "robust_finish_rate": robust["finished"] / robust["runs"], "cpu_seconds": meta["cpu_seconds"],
             "wall_seconds": meta["wall_seconds"], "es_iterations": es_budget(meta),
-            "adapt": "adapt" in meta.get("stages", {}), "command": meta["command"],
-            "run": str(run_dir),
-            "candidates": candidate_rows(run_dir, state), "settings": meta.get("settings")}
+            "adapt": "adapt" in meta.get("stages", {}), "command": meta["command"], "run": str(where),
+            "candidates": candidates, "settings": meta.get("settings")}
 
 
 def _budgets(rows: Sequence[dict[str, Any]]) -> str:
@@ -123,6 +149,7 @@ def _budgets(rows: Sequence[dict[str, Any]]) -> str:
     budgets = sorted({(r.get("es_iterations"), bool(r.get("adapt"))) for r in rows},
                      key=lambda b: (b[0] is None, b[0] or 0, b[1]))
     return ", ".join(("-" if b is None else str(b)) + (" + adapt" if adapt else "") for b, adapt in budgets)
+
 
 
 def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]:
@@ -197,11 +224,17 @@ def stored(out: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
 
 
 def carry(rows: Sequence[dict[str, Any]], kept: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """``rows`` (from run folders) and every row of ``kept`` (a stored table) whose cell and seed ``rows`` do not
-    have, sorted by cell and seed: a run folder's row replaces the stored one of its cell and seed."""
-    key = lambda r: (int(r["tyre"]), str(r["layout"]), int(r["seed"]))  # noqa: E731
+    """``rows`` (from run or driver folders) and every row of ``kept`` (a stored table) that none of ``rows`` replaces,
+    sorted by cell and seed: a row replaces the stored one of the same cell, seed, command and budget (ES iterations,
+    adapt stage), the same run made again or measured again; a stored row of another budget stays (a run of an
+    earlier recipe)."""
+    def key(r: dict[str, Any]) -> tuple[Any, ...]:
+        return (int(r["tyre"]), str(r["layout"]), int(r["seed"]), r.get("command"), r.get("es_iterations"),
+                bool(r.get("adapt")))
+
     have = {key(r) for r in rows}
-    return sorted([*rows, *(r for r in kept if key(r) not in have)], key=key)
+    return sorted([*rows, *(r for r in kept if key(r) not in have)],
+                  key=lambda r: (int(r["tyre"]), str(r["layout"]), int(r["seed"])))
 
 
 def at_todays_recipe(row: dict[str, Any]) -> bool:
@@ -418,6 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=RESULTS, help="where seeds.{md,json} go (default results/)")
     p.add_argument("--train-args", default="", help="extra train.py options for every run, quoted")
     p.add_argument("--report-only", action="store_true", help="no training: tables from the finished runs")
+    p.add_argument("--drivers", nargs="+", type=Path, default=[], metavar="FOLDER",
+                   help="driver folders of pipeline runs made elsewhere (e.g. agents/models/sac-es/*): their rows "
+                        "(from meta.json; robustness set driven here) join the table like a run folder's")
     p.add_argument("--no-carry", action="store_true",
                    help="the tables from the runs folder only, not also the rows stored in --out before")
     return p
@@ -433,7 +469,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(err))
     if not args.report_only:
         sweep(cells, seeds, args.runs, args.address, shlex.split(args.train_args))
-    rows = [r for r in collect(args.runs, cells) if r["seed"] in seeds]
+    try:
+        given = [row_of_driver(folder) for folder in args.drivers]
+    except ValueError as err:
+        parser.error(str(err))
+    # a run folder here is newer than a copy of its driver: it wins over a driver folder of the same cell and seed
+    rows = carry([r for r in collect(args.runs, cells) if r["seed"] in seeds], given)
     singles = collect(args.runs, cells, SINGLES)
     if not args.no_carry:
         kept_rows, kept_singles = stored(args.out)

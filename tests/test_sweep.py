@@ -52,6 +52,14 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
         kept = [c for c in r["candidates"] if c["kept"]]
         assert [c["seed"] for c in kept] == [meta["kept_seed"]] and kept[0]["ran_to_end"]
     assert (tmp_path / "runs" / "tyre2_fwd").is_dir() and (tmp_path / "runs" / "tyre2_fwd_seed1").is_dir()
+    # a run's driver folder alone (as shipped, without the run folder) gives the same row, robustness set driven again
+    from eval.sweep import row_of_driver
+
+    for r in rows:
+        alone = row_of_driver(Path(r["run"]) / "driver")
+        assert alone["run"] == str(Path(r["run"]) / "driver")
+        same = [json.dumps({k: v for k, v in row.items() if k != "run"}, sort_keys=True) for row in (alone, r)]
+        assert same[0] == same[1]  # as json: a gap of nan (DNF) equals itself
     # two seeds are two different runs
     a, b = (np.load(kept_folder(Path(r["run"]), json.loads((Path(r["run"]) / "pipeline.json").read_text()))
                     / "es" / "es_state.npz")["theta"] for r in rows)
@@ -80,7 +88,12 @@ def test_tiny_sweep_runs_on_ray_and_resumes(tmp_path):
     # robustness set included, are measured on the driver they keep then
     larger = sweep(tmp_path, train_args=TINY.replace("--es-iterations 2", "--es-iterations 4"))
     assert larger.returncode == 0, larger.stderr[-3000:]
-    for r in json.loads((tmp_path / "results" / "seeds.json").read_text()):
+    table = json.loads((tmp_path / "results" / "seeds.json").read_text())
+    larger_rows = [r for r in table if r["es_iterations"] == 4]
+    assert [r["seed"] for r in larger_rows] == [0, 1]
+    # the rows of the smaller budget stay, stored (another command: its runs were taken on)
+    assert json.dumps([r for r in table if r["es_iterations"] == 2]) == json.dumps(rows)
+    for r in larger_rows:
         state = json.loads((Path(r["run"]) / "pipeline.json").read_text())
         assert state["driver"]["stages"]["es"]["iterations"] == 4 and r["es_iterations"] == 4
         cache = json.loads((kept_folder(Path(r["run"]), state) / "robustness.json").read_text())
@@ -188,10 +201,11 @@ def test_stored_rows_are_carried_and_a_run_folder_replaces_its_cell_and_seed():
     from eval.sweep import carry
 
     stored = [_stored_row(4, "awd", 0, 1.0), _stored_row(4, "awd", 1, 2.0), _stored_row(3, "fwd", 0, 3.0)]
-    fresh = [_stored_row(4, "awd", 1, 9.0), _stored_row(1, "rwd", 2, 4.0)]
+    fresh = [_stored_row(4, "awd", 1, 9.0), _stored_row(1, "rwd", 2, 4.0),
+             _stored_row(4, "awd", 0, 5.0, es_iterations=3200, adapt=True)]  # another recipe's run of seed 0
     rows = carry(fresh, stored)
-    assert [(r["tyre"], r["layout"], r["seed"], r["gap_pct"]) for r in rows] == [
-        (1, "rwd", 2, 4.0), (3, "fwd", 0, 3.0), (4, "awd", 0, 1.0), (4, "awd", 1, 9.0)]
+    assert sorted((r["tyre"], r["layout"], r["seed"], r["gap_pct"]) for r in rows) == [
+        (1, "rwd", 2, 4.0), (3, "fwd", 0, 3.0), (4, "awd", 0, 1.0), (4, "awd", 0, 5.0), (4, "awd", 1, 9.0)]
 
 
 def test_report_keeps_the_stored_rows_of_runs_not_here(tmp_path):
@@ -235,3 +249,15 @@ def test_today_s_recipe_is_told_from_the_recorded_settings():
     assert at_todays_recipe(_stored_row(4, "awd", 1, 2.0))
     assert not at_todays_recipe(_stored_row(2, "rwd", 1, 2.0))
     assert at_todays_recipe(_stored_row(2, "rwd", 1, 2.0, es_iterations=3200, adapt=True))
+
+
+def test_a_folder_no_pipeline_run_wrote_is_refused_by_name(tmp_path):
+    from eval.sweep import main, row_of_driver
+
+    with pytest.raises(ValueError, match="not the driver of a from-scratch pipeline run"):
+        row_of_driver(tmp_path)
+    (tmp_path / "meta.json").write_text(json.dumps({"command": "python train.py", "from_scratch": False}))
+    with pytest.raises(ValueError, match=str(tmp_path)):
+        row_of_driver(tmp_path)
+    with pytest.raises(SystemExit):
+        main(["--report-only", "--drivers", str(tmp_path), "--out", str(tmp_path / "out")])
