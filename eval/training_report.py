@@ -28,6 +28,8 @@ from eval.envelope_draw import weights_digest
 from uturn_env.files import write_atomic
 
 MARKS = (10, 20, 30, 45, 60)  # [CPU-min]
+STAGES_HEADING = "## Where the CPU time goes"  # shipped.md's per-stage table
+ADAPT_PARTS = ("privileged", "estimator", "student")  # the adapt stage's parts in a driver's meta.json
 
 
 def _float(text: str | None) -> float:
@@ -182,6 +184,27 @@ def shipped(out: Path, results: Path | None = None) -> str:
         scaled = " / ".join(_scaled_gap(runs.get(k)) for k in ("0.95", "1.05")) if runs else "-"
         lines.append(f"| {tyre}-{layout} | {made} | {iterations} | {'-' if gap is None else f'{gap:+.2f}'} | {cpu} | "
                      f"{random} | {robust} | {drawn} | {'-' if price is None else f'{price:+.2f}'} | {scaled} |")
+    lines += ["", STAGES_HEADING, "",
+              "From each default driver's `meta.json` (`stages`, `cpu_seconds`): CPU minutes per stage of the run "
+              "that made it, one thread. Screen: the other candidates up to the screen (`agents.pipeline.Selection`); "
+              "SAC, ES and adapt: the kept candidate's stages; adapt split into its privileged ES, estimator and "
+              "student parts (`agents.adaptive`). Episodes: all stages, the screen included (the env steps are not given: "
+              "the ES stages of runs made before they were counted per step record fewer).", "",
+              "| cell | screen | SAC | ES | adapt (privileged / estimator / student) | total CPU-min | wall-min | "
+              "episodes [k] |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for tyre, layout in CELLS:
+        meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
+        if not meta.get("from_scratch"):
+            continue
+        stages = meta.get("stages", {})
+        adapt = stages.get("adapt")
+        parts = (adapt or {}).get("parts", {})
+        split = "-" if not adapt else (f"{_minutes(adapt)} ({' / '.join(_minutes(parts.get(k)) for k in ADAPT_PARTS)})")
+        episodes = sum(int(v.get("episodes") or 0) for v in stages.values())
+        lines.append(f"| {tyre}-{layout} | {_minutes(stages.get('screen'))} | {_minutes(stages.get('sac'))} | "
+                     f"{_minutes(stages.get('es'))} | {split} | {meta['cpu_seconds'] / 60:.1f} | "
+                     f"{meta['wall_seconds'] / 60:.1f} | {episodes / 1e3:.0f} |")
     text = "\n".join(lines) + "\n"
     write_atomic(out / "shipped.md", text)
     return text

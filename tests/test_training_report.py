@@ -80,3 +80,29 @@ def test_the_adapt_stage_continues_the_curve_and_its_student_is_what_is_kept(tmp
     # (here one validation case short), then its next kept evaluation
     assert [p["kept_gap"] for p in points] == [15.0, 4.0, 3.0, 3.0, 3.0, 2.5, 2.5, 1.8]
     assert [p["kept_finish"] for p in points][-3:] == [0.0, 0.0, 1.0]
+
+
+def test_the_stage_table_gives_each_shipped_run_s_cpu_minutes_per_stage(tmp_path):
+    """Each stage's CPU minutes as the driver's meta.json records them, the adapt stage's parts beside it, and '-'
+    for a stage the run did not have (the ES-only recipes have no adapt stage)."""
+    from uturn_env.paper import CELLS
+
+    text = shipped(tmp_path, tmp_path).split("## Where the CPU time goes")[1]
+    adaptive = 0
+    for tyre, layout in CELLS:
+        meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
+        line = next(x for x in text.splitlines() if x.startswith(f"| {tyre}-{layout} |"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        stages = meta["stages"]
+        assert [float(c) for c in cells[1:4]] == [round(stages[k]["cpu_seconds"] / 60, 1)
+                                                  for k in ("screen", "sac", "es")], line
+        assert float(cells[5]) == round(meta["cpu_seconds"] / 60, 1), line
+        if "adapt" in stages:
+            adaptive += 1
+            parts = stages["adapt"]["parts"]
+            expected = [round(parts[k]["cpu_seconds"] / 60, 1) for k in ("privileged", "estimator", "student")]
+            assert cells[4] == (f"{stages['adapt']['cpu_seconds'] / 60:.1f} ("
+                                + " / ".join(f"{x:.1f}" for x in expected) + ")"), line
+        else:
+            assert cells[4] == "-", line
+    assert adaptive >= 1  # the shipped defaults hold adaptive drivers (agents/recipes.toml)
