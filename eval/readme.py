@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from eval.solve_ocp import MESH_SECTION
+from eval.training_report import STAGES_HEADING
 from uturn_env.files import write_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +54,8 @@ def _section(path: Path, heading: str | None = None, tables: int = 1) -> str:
 #: file's first table).
 SOURCES: dict[str, tuple[str, str | None]] = {
     "leaderboard": ("leaderboard.md", "## Summary"), "seeds": ("seeds.md", None), "training": ("training.md", None),
-    "shipped": ("shipped.md", None), "shipped_stages": ("shipped.md", "## Where the CPU time goes"), "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
+    "shipped": ("shipped.md", None), "shipped_stages": ("shipped.md", STAGES_HEADING),
+    "bench_ocp": ("bench_ocp.md", None), "tracker": ("tracker.md", None),
     "time_loss": ("time_loss.md", None), "videos": ("videos/videos.md", None), "table4": ("table4.md", None),
     "reproduction": ("reproduction.md", None), "tradeoff": ("tradeoff.md", None),
     "adaptation": ("adaptation.md", None),

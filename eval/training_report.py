@@ -188,8 +188,8 @@ def shipped(out: Path, results: Path | None = None) -> str:
               "From each default driver's `meta.json` (`stages`, `cpu_seconds`): CPU minutes per stage of the run "
               "that made it, one thread. Screen: the other candidates up to the screen (`agents.pipeline.Selection`); "
               "SAC, ES and adapt: the kept candidate's stages; adapt split into its privileged ES, estimator and "
-              "student parts (`agents.adaptive`). Episodes: all stages, the screen included (the env steps are not given: "
-              "the ES stages of runs made before they were counted per step record fewer).", "",
+              "student parts (`agents.adaptive`). Episodes: all stages, the screen included (the env steps are not "
+              "given: the ES stages of runs made before they were counted per step record fewer).", "",
               "| cell | screen | SAC | ES | adapt (privileged / estimator / student) | total CPU-min | wall-min | "
               "episodes [k] |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
