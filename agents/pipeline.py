@@ -196,9 +196,30 @@ def git_commit() -> str | None:
 
 
 def thread_settings(torch_threads: int) -> dict[str, Any]:
+    """The threads and the machine a run used. ``cpu_model``: a CPU-second is not the same work on every machine
+    (measured: the ES population rollouts took 0.25 s of CPU on one 2-core x86_64 machine and 0.77 s on another,
+    ``python -m eval.bench_env --trig``), so a run's CPU time says which CPU it was counted on."""
     return {"torch_threads": torch_threads, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
             "MKL_NUM_THREADS": os.environ.get("MKL_NUM_THREADS"), "cpu_count": os.cpu_count(),
-            "machine": platform.machine(), "python": platform.python_version()}
+            "machine": platform.machine(), "cpu_model": cpu_model(), "python": platform.python_version()}
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str | None:
+    """The CPU's model name as the kernel reports it (``model name`` in ``/proc/cpuinfo``, with its clock where
+    given), else ``platform.processor()``; None where neither says."""
+    try:
+        lines = cpuinfo.read_text().splitlines()
+    except OSError:
+        lines = []
+    found: dict[str, str] = {}
+    for line in lines:  # the first CPU's lines
+        key, _, value = line.partition(":")
+        if key.strip() in ("model name", "cpu MHz"):
+            found.setdefault(key.strip(), value.strip())
+    name = found.get("model name")
+    if name:
+        return f"{name} ({float(found['cpu MHz']):.0f} MHz)" if found.get("cpu MHz") else name
+    return platform.processor() or None
 
 
 #: The packages whose versions a driver's meta.json records: the same command, seed and commit give the same driver

@@ -79,7 +79,7 @@ def test_one_command_runs_both_stages_and_records_provenance(tiny_run):
     assert meta["cpu_seconds"] == pytest.approx(sum(stages[s]["cpu_seconds"] for s in ("sac", "es", "adapt")), abs=0.2)
     assert 0 < stages["sac"]["cpu_seconds"] and 0 < stages["es"]["cpu_seconds"] and 0 < adapt["cpu_seconds"]
     assert meta["wall_seconds"] >= 0.5 * meta["cpu_seconds"]
-    assert meta["threads"]["torch_threads"] == 1 and meta["git_commit"]
+    assert meta["threads"]["torch_threads"] == 1 and "cpu_model" in meta["threads"] and meta["git_commit"]
     assert meta["packages"]["numpy"] == np.__version__ and meta["packages"]["torch"] == torch.__version__
     assert meta["packages"]["stable-baselines3"] == stable_baselines3.__version__
     assert meta["settings"]["es"]["iterations"] == 2 and meta["settings"]["es"]["population"] == 4
@@ -417,3 +417,14 @@ def test_the_adapt_stage_alone_starts_from_a_given_driver(tiny_run, tmp_path):
     # from the same weights with the same settings and seed: the whole run's adapt stage, array for array
     with np.load(alone / "driver" / "adaptive.npz") as a, np.load(out / "driver" / "adaptive.npz") as b:
         assert all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def test_a_run_records_the_cpu_its_time_was_counted_on(tmp_path):
+    from agents.pipeline import cpu_model
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: Example CPU 9000\ncpu MHz\t\t: 2999.6\n\n"
+                    "processor\t: 1\nmodel name\t: Other\ncpu MHz\t\t: 1.0\n")
+    assert cpu_model(info) == "Example CPU 9000 (3000 MHz)"
+    info.write_text("processor\t: 0\nmodel name\t: No clock given\n")
+    assert cpu_model(info) == "No clock given"
