@@ -64,6 +64,37 @@ def curve(run: Path) -> list[dict[str, float]]:
                            "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
                            "finish": _float(r["finish_rate"])})
     points += _adapt_points(run / ADAPT, es_cpu)
+    return _with_kept(points)
+
+
+def driver_curve(folder: Path) -> list[dict[str, Any]]:
+    """:func:`curve` of the run that wrote the driver folder ``folder`` (``<run>/driver``, or its shipped copy
+    ``agents/models/sac-es/<cell>``), from what the folder holds: the SAC stage as its kept actor alone (``meta.json``
+    ``sac_result``, after the screen's and the SAC stage's CPU time; its evaluations are not in the folder), then
+    ``es.csv``, ``privileged.jsonl`` and ``student.jsonl`` (after the estimator's CPU time, ``meta.json``)."""
+    meta = json.loads((Path(folder) / "meta.json").read_text())
+    stages = meta.get("stages") or {}
+    sac_cpu = sum(float((stages.get(k) or {}).get("cpu_seconds") or 0.0) for k in ("screen", "sac"))
+    sac = meta.get("sac_result") or {}
+    points: list[dict[str, Any]] = []
+    if sac:
+        points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(sac.get("time")),
+                       "gap": _float(sac.get("gap_percent")), "finish": _float(sac.get("finish_rate"))})
+    es_cpu = sac_cpu
+    es_file = Path(folder) / "es.csv"
+    if es_file.exists():
+        for r in csv.DictReader(es_file.open()):
+            cpu = _float(r.get("cpu_s"))
+            es_cpu = sac_cpu + (0.0 if math.isnan(cpu) else cpu)
+            points.append({"cpu": es_cpu, "stage": "es", "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
+                           "finish": _float(r["finish_rate"])})
+    estimator = (((stages.get("adapt") or {}).get("parts") or {}).get("estimator") or {}).get("cpu_seconds")
+    points += _adapt_points(Path(folder), es_cpu, float(estimator or 0.0))
+    return _with_kept(points)
+
+
+def _with_kept(points: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``points`` with the kept driver at each (module docstring) and the CPU minutes."""
     best, kept = -math.inf, (math.nan, math.nan)
     for p in points:
         if p["stage"] == "student":
@@ -79,8 +110,9 @@ def curve(run: Path) -> list[dict[str, float]]:
     return points
 
 
-def _adapt_points(folder: Path, start_cpu: float) -> list[dict[str, Any]]:
-    """The adapt stage's evaluations (privileged, then student after the estimator rounds' CPU time)."""
+def _adapt_points(folder: Path, start_cpu: float, estimator_cpu: float | None = None) -> list[dict[str, Any]]:
+    """The adapt stage's evaluations (privileged, then student after the estimator rounds' CPU time: ``estimator_cpu``
+    where given, else the rounds' own records, ``estimator<r>.npz``)."""
     import numpy as np
 
     points: list[dict[str, Any]] = []
@@ -97,7 +129,9 @@ def _adapt_points(folder: Path, start_cpu: float) -> list[dict[str, Any]]:
             points.append({"cpu": cpu, "stage": stage, "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
                            "finish": math.nan if finished is None else finished / cases, "kept": bool(r["kept"]),
                            "validated": finished == cases})
-        if stage == "privileged":
+        if stage == "privileged" and estimator_cpu is not None:
+            cpu += estimator_cpu
+        elif stage == "privileged":
             for round_file in sorted(folder.glob("estimator*.npz")):
                 with np.load(round_file) as data:
                     cpu += float(data["cpu"])
@@ -210,8 +244,9 @@ def shipped(out: Path, results: Path | None = None) -> str:
     return text
 
 
-def report(runs_dir: Path, out: Path) -> str:
-    """``<out>/training.md``: a table of the runs, then one of the candidates inside runs of several
+def report(runs_dir: Path, out: Path, drivers: list[Path] | None = None) -> str:
+    """``<out>/training.md``: a table of the runs (the run folders under ``runs_dir``, then the runs that wrote the
+    driver folders ``drivers``, :func:`driver_curve`), then one of the candidates inside runs of several
     (:class:`agents.pipeline.Selection`, ``<run>/seed<k>/``), each on its own; the figure draws the runs."""
     runs = sorted(p.parent for p in Path(runs_dir).glob(f"*/{STATE}"))
     candidates = sorted(p.parent for p in Path(runs_dir).glob(f"*/seed*/{STATE}"))
@@ -228,10 +263,16 @@ def report(runs_dir: Path, out: Path) -> str:
              "CPU minutes of the run's own process (one thread) and its compiler calls. Screen: the CPU minutes of "
              "a run's other candidates up to the screen (`agents.pipeline.Selection`); its SAC and ES columns are "
              "the kept candidate's, whose curve starts after them.", "", *head,
-             *_rows(runs, Path(runs_dir), curves), "", "## The candidates, each on its own", "",
-             "The candidate runs inside the runs above (`<run>/seed<k>/`): the kept one ran to the end, the others "
-             "stopped at the screen (those that ran to the end had been run on their own before).", "", *head,
-             *_rows(candidates, Path(runs_dir), None)]
+             *_rows(runs, Path(runs_dir), curves), *_driver_rows(drivers or [], curves)]
+    if drivers:
+        lines[2] += (" A driver folder's row (its path in the run column) is the run that wrote it, from the folder: "
+                     "its SAC stage by its kept actor alone (`meta.json`), then `es.csv` and the adapt stage's "
+                     "records; the screen's and the estimator's CPU time from `meta.json`.")
+    if candidates:
+        lines += ["", "## The candidates, each on its own", "",
+                  "The candidate runs inside the runs above (`<run>/seed<k>/`): the kept one ran to the end, the "
+                  "others stopped at the screen (those that ran to the end had been run on their own before).", "",
+                  *head, *_rows(candidates, Path(runs_dir), None)]
     text = "\n".join(lines) + "\n"
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "training.md", text)
@@ -259,6 +300,26 @@ def _rows(runs: list[Path], runs_dir: Path, curves: dict[str, list[dict[str, Any
                      f" | {_minutes(stages.get('screen'))} | {_minutes(stages.get('sac'))} | "
                      f"{_minutes(stages.get('es'))} | {_minutes(stages.get('adapt'))}"
                      f"{'' if done else ' (unfinished)'} | "
+                     f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
+                     + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
+    return lines
+
+
+def _driver_rows(folders: list[Path], curves: dict[str, list[dict[str, Any]]]) -> list[str]:
+    lines = []
+    for folder in folders:
+        meta = json.loads((Path(folder) / "meta.json").read_text())
+        points = driver_curve(Path(folder))
+        if not points:
+            continue
+        curves[Path(folder).name] = points
+        stages = meta.get("stages", {})
+        after_sac = [p for p in points if p["stage"] == "sac"]
+        marks = [_gap_text(kept_at(points, m)) for m in MARKS]
+        last = points[-1]
+        lines.append(f"| {folder} | {meta.get('command')} | {_minutes(stages.get('screen'))} | "
+                     f"{_minutes(stages.get('sac'))} | {_minutes(stages.get('es'))} | "
+                     f"{_minutes(stages.get('adapt'))} | "
                      f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
                      + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
     return lines
@@ -299,9 +360,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--shipped-only", action="store_true",
                         help="only <out>/shipped.md (from the shipped drivers' meta.json and the results files), "
                              "leaving training.md as it is: for a checkout without the runs")
+    parser.add_argument("--drivers", nargs="+", type=Path, default=[], metavar="FOLDER",
+                        help="driver folders of pipeline runs (e.g. agents/models/sac-es/*): their runs' rows, from "
+                             "what the folders hold, for a checkout without the run folders")
     args = parser.parse_args(argv)
     if not args.shipped_only:
-        print(report(args.runs, args.out))
+        print(report(args.runs, args.out, args.drivers))
     print(shipped(args.out))
     return 0
 

@@ -106,3 +106,40 @@ def test_the_stage_table_gives_each_shipped_run_s_cpu_minutes_per_stage(tmp_path
         else:
             assert cells[4] == "-", line
     assert adaptive >= 1  # the shipped defaults hold adaptive drivers (agents/recipes.toml)
+
+
+def test_a_driver_folder_gives_its_run_s_curve_from_what_it_holds(tmp_path):
+    """The same run as in the adapt-stage test above, seen through its driver folder only (the SAC stage by its
+    kept actor, meta.json's CPU times): the same points from the ES stage on, the same kept driver."""
+    import numpy as np
+
+    from eval.training_report import curve, driver_curve
+
+    run = tmp_path / "run"
+    for folder in ("sac", "es", "adapt"):
+        (run / folder).mkdir(parents=True)
+    (run / "pipeline.json").write_text(json.dumps({"stages": {"screen": {"cpu_seconds": 60.0}}}))
+    (run / "sac" / "eval.csv").write_text("time,gap_percent,finish_rate,cpu_s\n9.5,20.0,1.0,200\n"
+                                          "9.0,15.0,1.0,300\n")
+    es = "time,gap_percent,finish_rate,cpu_s\n8.2,4.0,1.0,60\n8.0,3.0,1.0,120\n"
+    (run / "es" / "es.csv").write_text(es)
+    line = '{{"time": {}, "gap_percent": {}, "validation_finished": {}, "validation_cases": 68, "kept": {}{}}}'
+    privileged = "\n".join([line.format(8.0, 3.0, 60, "false", ""), line.format(7.9, 1.0, 68, "true", ', "cpu_s": 60')])
+    student = "\n".join([line.format(7.95, 2.5, 67, "true", ""), line.format(7.92, 1.8, 68, "true", ', "cpu_s": 60')])
+    (run / "adapt" / "privileged.jsonl").write_text(privileged + "\n")
+    (run / "adapt" / "student.jsonl").write_text(student + "\n")
+    np.savez(run / "adapt" / "estimator0.npz", cpu=120.0)
+    driver = tmp_path / "driver"
+    driver.mkdir()
+    (driver / "es.csv").write_text(es)
+    (driver / "privileged.jsonl").write_text(privileged + "\n")
+    (driver / "student.jsonl").write_text(student + "\n")
+    (driver / "meta.json").write_text(json.dumps({
+        "command": "python train.py --tyre 4 --layout awd", "sac_result": {"time": 9.0, "gap_percent": 15.0,
+                                                                           "finish_rate": 1.0},
+        "stages": {"screen": {"cpu_seconds": 60.0}, "sac": {"cpu_seconds": 300.0}, "es": {"cpu_seconds": 120.0},
+                   "adapt": {"cpu_seconds": 240.0, "parts": {"estimator": {"cpu_seconds": 120.0}}}}}))
+    from_run, from_driver = curve(run), driver_curve(driver)
+    assert [p["cpu_min"] for p in from_run] == [13 / 3, 6.0, 7.0, 8.0, 8.0, 9.0, 11.0, 12.0]
+    keys = ("cpu_min", "stage", "gap", "kept_gap", "kept_finish")
+    assert [[p[k] for k in keys] for p in from_driver] == [[p[k] for k in keys] for p in from_run[1:]]
