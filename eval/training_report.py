@@ -54,15 +54,7 @@ def curve(run: Path) -> list[dict[str, float]]:
             sac_cpu = offset + _float(r.get("cpu_s"))
             points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(r["time"]),
                            "gap": _float(r["gap_percent"]), "finish": _float(r["finish_rate"])})
-    es_file = run / "es" / "es.csv"
-    es_cpu = sac_cpu
-    if es_file.exists():
-        for r in csv.DictReader(es_file.open()):
-            cpu = _float(r.get("cpu_s"))
-            es_cpu = sac_cpu + (0.0 if math.isnan(cpu) else cpu)
-            points.append({"cpu": es_cpu, "stage": "es",
-                           "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
-                           "finish": _float(r["finish_rate"])})
+    es_cpu = _es_points(run / "es" / "es.csv", sac_cpu, points)
     points += _adapt_points(run / ADAPT, es_cpu)
     return _with_kept(points)
 
@@ -80,14 +72,7 @@ def driver_curve(folder: Path) -> list[dict[str, Any]]:
     if sac:
         points.append({"cpu": sac_cpu, "stage": "sac", "time": _float(sac.get("time")),
                        "gap": _float(sac.get("gap_percent")), "finish": _float(sac.get("finish_rate"))})
-    es_cpu = sac_cpu
-    es_file = Path(folder) / "es.csv"
-    if es_file.exists():
-        for r in csv.DictReader(es_file.open()):
-            cpu = _float(r.get("cpu_s"))
-            es_cpu = sac_cpu + (0.0 if math.isnan(cpu) else cpu)
-            points.append({"cpu": es_cpu, "stage": "es", "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
-                           "finish": _float(r["finish_rate"])})
+    es_cpu = _es_points(Path(folder) / "es.csv", sac_cpu, points)
     estimator = (((stages.get("adapt") or {}).get("parts") or {}).get("estimator") or {}).get("cpu_seconds")
     points += _adapt_points(Path(folder), es_cpu, float(estimator or 0.0))
     return _with_kept(points)
@@ -108,6 +93,19 @@ def _with_kept(points: list[dict[str, Any]]) -> list[dict[str, Any]]:
         p["kept_gap"], p["kept_finish"] = kept
         p["cpu_min"] = p["cpu"] / 60.0
     return points
+
+
+def _es_points(es_file: Path, start_cpu: float, points: list[dict[str, Any]]) -> float:
+    """Appends the ES stage's evaluations (``es.csv``, where it exists) to ``points``, their CPU time counted from
+    ``start_cpu``; returns the CPU time at the stage's end."""
+    es_cpu = start_cpu
+    if es_file.exists():
+        for r in csv.DictReader(es_file.open()):
+            cpu = _float(r.get("cpu_s"))
+            es_cpu = start_cpu + (0.0 if math.isnan(cpu) else cpu)
+            points.append({"cpu": es_cpu, "stage": "es", "time": _float(r["time"]), "gap": _float(r["gap_percent"]),
+                           "finish": _float(r["finish_rate"])})
+    return es_cpu
 
 
 def _adapt_points(folder: Path, start_cpu: float, estimator_cpu: float | None = None) -> list[dict[str, Any]]:
@@ -199,8 +197,9 @@ def shipped(out: Path, results: Path | None = None) -> str:
              "| cell | made by | ES iterations | nominal gap [%] | CPU-min | random starts | robustness set | "
              "envelope draw | grip price [%] | gap on D x 0.95 / 1.05 [%] |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    metas = {cell: json.loads((agents.model_folder(*cell) / "meta.json").read_text()) for cell in CELLS}
     for tyre, layout in CELLS:
-        meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
+        meta = metas[(tyre, layout)]
         made = (f"`{meta['command']}`" + ("" if "selection" in meta else " (one candidate, before the screen)")
                 if meta.get("from_scratch") else "hand-made chain (legacy)")
         cpu = f"{meta['cpu_seconds'] / 60:.1f}" if meta.get("from_scratch") else "-"
@@ -227,8 +226,7 @@ def shipped(out: Path, results: Path | None = None) -> str:
               "| cell | screen | SAC | ES | adapt (privileged / estimator / student) | total CPU-min | wall-min | "
               "episodes [k] |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for tyre, layout in CELLS:
-        meta = json.loads((agents.model_folder(tyre, layout) / "meta.json").read_text())
+    for (tyre, layout), meta in metas.items():
         if not meta.get("from_scratch"):
             continue
         stages = meta.get("stages", {})
