@@ -57,9 +57,11 @@ from typing import Any
 
 from uturn_env.files import write_atomic
 
+from .adaptive import LATER_OPTIONS as ADAPT_LATER
 from .adaptive import AdaptConfig
 from .config import TrainConfig, repo_relative
 from .finetune import CHECKPOINT, LAST, ESConfig
+from .finetune import LATER_OPTIONS as ES_LATER
 
 STAGES = ("sac", "es", "adapt")  # every stage, in order
 DEFAULT_STAGES = ("sac", "es")  # what python train.py runs where the cell's recipe has no adapt stage (--adapt: STAGES)
@@ -168,6 +170,14 @@ def config_flags(sac: TrainConfig, es: ESConfig | None = None, adapt: AdaptConfi
     elif recipe_adapts:
         out += " --no-adapt"
     return out
+
+
+def recorded_configs(settings: dict[str, Any]) -> tuple[TrainConfig, ESConfig, AdaptConfig | None]:
+    """The SAC, ES and adapt configurations a driver's ``meta.json`` records (``settings``, as :func:`_write_driver`
+    writes them; adapt None for a run without the stage), options added since taking the values that reproduce
+    earlier runs (``LATER_OPTIONS``). TypeError for a setting today's code no longer has."""
+    adapt = AdaptConfig(**{**ADAPT_LATER, **settings["adapt"]}) if settings.get("adapt") else None
+    return TrainConfig(**settings["sac"]), ESConfig(**{**ES_LATER, **settings["es"]}), adapt
 
 
 def command_line(tyre: int, layout: str, seed: int = 0, selection: Selection | None = None,

@@ -21,10 +21,10 @@ interquartile mean (IQM) of the gaps with its 95 % stratified bootstrap CI (rlia
 The two json files are the table's store: the rows already there are kept unless a finished run folder under
 ``--runs`` (or a driver folder given with ``--drivers``) has a row of the same cell, seed, command and budget, which
 replaces it (:func:`carry`; ``--no-carry``: the runs folder only). So a run made on another machine, or one whose
-folder is gone, keeps its row. So a seed table grows over
-sweeps on machines that do not share a runs folder. The table's main part holds the rows at today's recipe of their
-cell (:func:`at_todays_recipe`: the run needs no flag today, ``agents.pipeline.config_flags``); the others go to its
-"Earlier recipes" part, with the ES budget they were made with.
+folder is gone, keeps its row, and a seed table grows over sweeps on machines that do not share a runs folder. The
+table's main part holds the rows at today's recipe of their cell (:func:`at_todays_recipe`: the run needs no flag
+today, ``agents.pipeline.config_flags``); the others go to its "Other recipes" part, with the ES budget they were
+made with.
 """
 
 from __future__ import annotations
@@ -151,7 +151,6 @@ def _budgets(rows: Sequence[dict[str, Any]]) -> str:
     return ", ".join(("-" if b is None else str(b)) + (" + adapt" if adapt else "") for b, adapt in budgets)
 
 
-
 def candidate_rows(run_dir: Path, state: dict[str, Any]) -> list[dict[str, Any]]:
     """A run's candidates (``agents.pipeline.Selection``): seed, screen time (None: DNF), whether kept, and the gap
     of its own driver where it ran to the end (the kept one; others only if run to the end elsewhere first)."""
@@ -242,20 +241,14 @@ def at_todays_recipe(row: dict[str, Any]) -> bool:
     today's recipe (``agents.pipeline.config_flags``; options added since take the values that reproduce earlier
     runs, ``LATER_OPTIONS``). A row stored before runs recorded their settings is matched on what it records, the
     ES budget and whether the adapt stage followed."""
-    from agents.adaptive import LATER_OPTIONS as ADAPT_LATER
-    from agents.adaptive import AdaptConfig
-    from agents.config import TrainConfig
-    from agents.finetune import LATER_OPTIONS as ES_LATER
-    from agents.finetune import ESConfig
-    from agents.pipeline import config_flags, recipe
+    from agents.pipeline import config_flags, recipe, recorded_configs
 
     settings = row.get("settings")
     if not settings:
         _, es, _, adapts = recipe(int(row["tyre"]), str(row["layout"]), int(row["seed"]))
         return row.get("es_iterations") == es.iterations and bool(row.get("adapt")) == adapts
     try:
-        adapt = AdaptConfig(**{**ADAPT_LATER, **settings["adapt"]}) if settings.get("adapt") else None
-        flags = config_flags(TrainConfig(**settings["sac"]), ESConfig(**{**ES_LATER, **settings["es"]}), adapt)
+        flags = config_flags(*recorded_configs(settings))
     except (TypeError, KeyError, ValueError):  # a setting today's code no longer has, or one it rejects
         return False
     return flags == ""
@@ -321,20 +314,20 @@ def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]
     """The seed table; ``today_s(row)`` tells the rows of today's recipes from the others (default
     :func:`at_todays_recipe`)."""
     today_s = today_s or at_todays_recipe
-    other = [r for r in rows if not today_s(r)]
-    other_singles = [r for r in singles if not today_s(r)]
+    (today, other), (today_singles, other_singles) = _split(rows, today_s), _split(singles, today_s)
     lines = ["# Seeds: the training pipeline over seeds", "",
              "Written by `python -m eval.sweep` from every finished pipeline run of the cells and seeds asked for "
-             "and the rows it had stored before (`seeds.json`: a (cell, seed) without a run folder keeps its stored "
-             "row). Each run was made by exactly `python train.py --tyre T --layout L [--seed S]`, one CPU, as a Ray "
-             "task of the sweep or run directly. Gap = nominal manoeuvre time against the cell's OCP optimum; "
+             "and the rows it had stored before (`seeds.json`: a stored row stays unless a run of the same cell, "
+             "seed, command and budget replaces it). Each run was made by exactly `python train.py --tyre T --layout "
+             "L [--seed S]`, one CPU, as a Ray task of the sweep or run directly. Gap = nominal manoeuvre time "
+             "against the cell's OCP optimum; "
              "robustness = finish rate on the 50-run robustness set (`uturn_env.robustness`). CI: 95 % percentile "
              "bootstrap of the median (10 000 resamples). A run that did not finish counts as an infinite gap (DNF): "
              "worse than every finished run, never dropped. ES iterations: the ES budget the runs were made with "
              "(their drivers' `meta.json`), + adapt where the adapt stage followed. This part holds the runs of "
              "today's recipe of their cell (`agents/recipes.toml`: the runs need no flag today); the others are "
              "under Other recipes.", "",
-             *_part([r for r in rows if today_s(r)], [r for r in singles if today_s(r)], iqm=True)]
+             *_part(today, today_singles, iqm=True)]
     if other or other_singles:
         lines += ["", "## Other recipes", "",
                   "Runs whose settings are not today's recipe of their cell: made before the recipe or a default "
@@ -342,6 +335,12 @@ def to_markdown(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]
                   "in `seeds.json`, where the run recorded them, say which; no IQM across cells: their recipes "
                   "differ.", "", *_part(other, other_singles, iqm=False)]
     return "\n".join(lines) + "\n"
+
+
+def _split(rows: Sequence[dict[str, Any]], today_s: Any) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """``rows`` as (those ``today_s`` takes, the others), each in order; ``today_s`` called once per row."""
+    marks = [bool(today_s(r)) for r in rows]
+    return [r for r, m in zip(rows, marks) if m], [r for r, m in zip(rows, marks) if not m]
 
 
 def _part(rows: Sequence[dict[str, Any]], singles: Sequence[dict[str, Any]], iqm: bool) -> list[str]:

@@ -260,12 +260,11 @@ def report(runs_dir: Path, out: Path, drivers: list[Path] | None = None) -> str:
              "finish rate of its evaluation runs where below 100 %. "
              "CPU minutes of the run's own process (one thread) and its compiler calls. Screen: the CPU minutes of "
              "a run's other candidates up to the screen (`agents.pipeline.Selection`); its SAC and ES columns are "
-             "the kept candidate's, whose curve starts after them.", "", *head,
+             "the kept candidate's, whose curve starts after them."
+             + (" A driver folder's row (its path in the run column) is the run that wrote it, from the folder: its "
+                "SAC stage by its kept actor alone (`meta.json`), then `es.csv` and the adapt stage's records; the "
+                "screen's and the estimator's CPU time from `meta.json`." if drivers else ""), "", *head,
              *_rows(runs, Path(runs_dir), curves), *_driver_rows(drivers or [], curves)]
-    if drivers:
-        lines[2] += (" A driver folder's row (its path in the run column) is the run that wrote it, from the folder: "
-                     "its SAC stage by its kept actor alone (`meta.json`), then `es.csv` and the adapt stage's "
-                     "records; the screen's and the estimator's CPU time from `meta.json`.")
     if candidates:
         lines += ["", "## The candidates, each on its own", "",
                   "The candidate runs inside the runs above (`<run>/seed<k>/`): the kept one ran to the end, the "
@@ -289,17 +288,8 @@ def _rows(runs: list[Path], runs_dir: Path, curves: dict[str, list[dict[str, Any
         name = str(run.relative_to(runs_dir))
         if curves is not None:
             curves[name] = points
-        stages = state.get("stages", {})
-        after_sac = [p for p in points if p["stage"] == "sac"]
-        marks = [_gap_text(kept_at(points, m)) for m in MARKS]
-        last = points[-1]
-        done = "driver" in state
-        lines.append(f"| {name} | {state.get('command') or 'stages ' + ','.join(state.get('stages_requested', []))}"
-                     f" | {_minutes(stages.get('screen'))} | {_minutes(stages.get('sac'))} | "
-                     f"{_minutes(stages.get('es'))} | {_minutes(stages.get('adapt'))}"
-                     f"{'' if done else ' (unfinished)'} | "
-                     f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
-                     + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
+        command = state.get("command") or "stages " + ",".join(state.get("stages_requested", []))
+        lines.append(_row_line(name, command, state.get("stages", {}), points, "driver" in state))
     return lines
 
 
@@ -311,16 +301,19 @@ def _driver_rows(folders: list[Path], curves: dict[str, list[dict[str, Any]]]) -
         if not points:
             continue
         curves[Path(folder).name] = points
-        stages = meta.get("stages", {})
-        after_sac = [p for p in points if p["stage"] == "sac"]
-        marks = [_gap_text(kept_at(points, m)) for m in MARKS]
-        last = points[-1]
-        lines.append(f"| {folder} | {meta.get('command')} | {_minutes(stages.get('screen'))} | "
-                     f"{_minutes(stages.get('sac'))} | {_minutes(stages.get('es'))} | "
-                     f"{_minutes(stages.get('adapt'))} | "
-                     f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
-                     + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
+        lines.append(_row_line(str(folder), str(meta.get("command")), meta.get("stages", {}), points, True))
     return lines
+
+
+def _row_line(name: str, command: str, stages: dict[str, Any], points: list[dict[str, Any]], done: bool) -> str:
+    """One run's row of training.md: its stages' CPU minutes, the kept gap after SAC, at the marks and at the end."""
+    after_sac = [p for p in points if p["stage"] == "sac"]
+    marks = [_gap_text(kept_at(points, m)) for m in MARKS]
+    last = points[-1]
+    return (f"| {name} | {command} | {_minutes(stages.get('screen'))} | {_minutes(stages.get('sac'))} | "
+            f"{_minutes(stages.get('es'))} | {_minutes(stages.get('adapt'))}{'' if done else ' (unfinished)'} | "
+            f"{_gap_text(after_sac[-1] if after_sac else None)} | " + " | ".join(marks)
+            + f" | {_gap_text(last)} | {100 * last['kept_finish']:.0f} % |")
 
 
 def _plot(curves: dict[str, list[dict[str, Any]]], path: Path) -> None:
