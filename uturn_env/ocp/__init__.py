@@ -18,7 +18,12 @@ so the free final time becomes a state ``t`` with dt/dss = 1 / (dss/dt) = (1 - s
   (``mumps_pivot_order`` 5). Measured on this problem (idle 2-core machine, the same 12-cell chain): METIS made
   the KKT factorisations ~40 % cheaper per iteration than MUMPS' automatic choice and, through different pivoting and
   inertia corrections, cut several warm starts from 150-250 IPOPT iterations to 20-50 (gravel RWD 132 s -> 1.3 s);
-  the 12-cell chain went from 238 s to 94 s with the same optima (<= 0.007 %);
+  the 12-cell chain went from 238 s to 94 s with the same optima (<= 0.007 %). Probed and not adopted: MUMPS
+  without its scaling (``mumps_scaling`` 0) took gravel RWD from gravel AWD's optimum in 26 final-mesh iterations
+  instead of 70 (2.0 s against 9.8 s, the other core busy), but the whole chain took 80.6 s against 75.7 s in the
+  same session (more iterations in other cells) and ended 0.002 % / 0.007 % above the shipped optima of dry and
+  gravel FWD; SPRAL (``linear_solver`` "spral", no GPU, no scaling) took the same 26 iterations at about twice
+  MUMPS' cost per factorisation;
 * results: :class:`OCPResult`, with time-domain interpolation, ``save``/``load``; :class:`ReplayDriver` replays
   one open loop through the env.
 
