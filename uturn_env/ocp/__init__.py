@@ -23,7 +23,11 @@ so the free final time becomes a state ``t`` with dt/dss = 1 / (dss/dt) = (1 - s
   instead of 70 (2.0 s against 9.8 s, the other core busy), but the whole chain took 80.6 s against 75.7 s in the
   same session (more iterations in other cells) and ended 0.002 % / 0.007 % above the shipped optima of dry and
   gravel FWD; SPRAL (``linear_solver`` "spral", no GPU, no scaling) took the same 26 iterations at about twice
-  MUMPS' cost per factorisation;
+  MUMPS' cost per factorisation; a primal-dual warm start on the final mesh (the parent cell's multipliers too,
+  ``warm_start_init_point``, mu_init 1e-6) against the primal one, six parent -> cell pairs: fewer iterations in
+  three (gravel AWD from dirt AWD 27 / 35, dry FWD from dry AWD 30 / 51, dirt RWD from wet RWD 33 / 52), more in
+  two (gravel RWD from gravel AWD 40 / 33, dry RWD from dry FWD 167 / 90), and the iteration limit for gravel FWD
+  from gravel AWD (56 primal);
 * results: :class:`OCPResult`, with time-domain interpolation, ``save``/``load``; :class:`ReplayDriver` replays
   one open loop through the env.
 
