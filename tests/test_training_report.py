@@ -143,3 +143,43 @@ def test_a_driver_folder_gives_its_run_s_curve_from_what_it_holds(tmp_path):
     assert [p["cpu_min"] for p in from_run] == [13 / 3, 6.0, 7.0, 8.0, 8.0, 9.0, 11.0, 12.0]
     keys = ("cpu_min", "stage", "gap", "kept_gap", "kept_finish")
     assert [[p[k] for k in keys] for p in from_driver] == [[p[k] for k in keys] for p in from_run[1:]]
+
+
+def test_the_report_of_a_runs_folder_has_a_row_per_run_and_one_per_candidate(tmp_path):
+    """report() on run folders: a finished run of two candidates (the kept one's curve after the screen), an
+    unfinished single run (flagged), each candidate again on its own; the kept gap at each CPU mark and at the end
+    from the runs' own records."""
+    from eval.training_report import report
+
+    runs = tmp_path / "runs"
+    done = runs / "tyre3_fwd"
+    for cand in ("seed0", "seed1"):
+        (done / cand / "sac").mkdir(parents=True)
+        (done / cand / "es").mkdir()
+        (done / cand / "pipeline.json").write_text(json.dumps({"stages": {}, "stages_requested": ["sac", "es"]}))
+    (done / "pipeline.json").write_text(json.dumps({
+        "kept": "seed1", "driver": "driver", "command": "python train.py --tyre 3 --layout fwd",
+        "stages": {"screen": {"cpu_seconds": 300.0}, "sac": {"cpu_seconds": 600.0}, "es": {"cpu_seconds": 1800.0}}}))
+    header = "time,gap_percent,finish_rate,cpu_s\n"
+    (done / "seed0" / "sac" / "eval.csv").write_text(header + "9.0,20.0,1.0,600\n")
+    (done / "seed0" / "es" / "es.csv").write_text(header + "8.5,9.0,1.0,300\n")
+    (done / "seed1" / "sac" / "eval.csv").write_text(header + "9.9,30.0,0.5,300\n9.5,25.0,1.0,600\n")
+    # SAC from 5 min (the screen): +30 (half finished) at 10 min; ES from 15 min: kept +6 at 20 min (the 21-min row
+    # is slower: not kept), +2.5 at its end at 45 min; no 60-min mark (the run ended before it)
+    (done / "seed1" / "es" / "es.csv").write_text(header + "8.4,6.0,1.0,300\n8.6,8.0,1.0,360\n8.2,2.5,1.0,1800\n")
+    open_run = runs / "tyre1_awd"
+    (open_run / "sac").mkdir(parents=True)
+    (open_run / "pipeline.json").write_text(json.dumps({"stages": {}, "stages_requested": ["sac", "es"]}))
+    (open_run / "sac" / "eval.csv").write_text(header + "7.5,24.0,0.75,540\n")
+    text = report(runs, tmp_path / "out")
+    lines = text.splitlines()
+    finished = next(x for x in lines if x.startswith("| tyre3_fwd |"))
+    assert finished == ("| tyre3_fwd | python train.py --tyre 3 --layout fwd | 5.0 | 10.0 | 30.0 | - | +25.0 "
+                        "| +30.0 (50 %) | +6.0 | +6.0 | +2.5 | - | +2.5 | 100 % |"), finished
+    unfinished = next(x for x in lines if x.startswith("| tyre1_awd |"))
+    assert unfinished.startswith("| tyre1_awd | stages sac,es | - | - | - | - (unfinished) | +24.0 (75 %) |"), unfinished
+    candidates = text.split("## The candidates, each on its own")[1].splitlines()
+    assert [x.split(" | ")[0] for x in candidates if x.startswith("| tyre")] == ["| tyre3_fwd/seed0",
+                                                                                "| tyre3_fwd/seed1"]
+    assert (tmp_path / "out" / "training.md").read_text() == text
+    assert (tmp_path / "out" / "training_curves.png").exists()
