@@ -177,7 +177,8 @@ def test_the_report_of_a_runs_folder_has_a_row_per_run_and_one_per_candidate(tmp
     assert finished == ("| tyre3_fwd | python train.py --tyre 3 --layout fwd | 5.0 | 10.0 | 30.0 | - | +25.0 "
                         "| +30.0 (50 %) | +6.0 | +6.0 | +2.5 | - | +2.5 | 100 % |"), finished
     unfinished = next(x for x in lines if x.startswith("| tyre1_awd |"))
-    assert unfinished.startswith("| tyre1_awd | stages sac,es | - | - | - | - (unfinished) | +24.0 (75 %) |"), unfinished
+    assert unfinished.startswith(
+        "| tyre1_awd | stages sac,es | - | - | - | - (unfinished) | +24.0 (75 %) |"), unfinished
     candidates = text.split("## The candidates, each on its own")[1].splitlines()
     assert [x.split(" | ")[0] for x in candidates if x.startswith("| tyre")] == ["| tyre3_fwd/seed0",
                                                                                 "| tyre3_fwd/seed1"]
